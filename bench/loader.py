@@ -24,11 +24,11 @@ Candidates (one function each, ``_cand_*``):
 * ``decode_only``: reading and decoding the same members of the same frames (the ceiling).
 * ``finish``: ``finish_views`` alone on one collated lean sample (``ms_per_view``), on
   ``--finish-device`` (CUDA time includes the host-to-device copy and a synchronise).
-* ``manual_lean`` / ``manual_lean_reduced_jpeg``: the stored-resolution lever: decode the JPEG at
-  half size with libjpeg-turbo's DCT scaling (``cv2.IMREAD_REDUCED_COLOR_2``, depth and K halved
-  to match) when the target plus the largest aug_crop zoom is at most half the stored size, else
-  not run; both go through the same hand-written read + ``make_view`` path, so their ratio is the
-  lever's gain.
+* ``lean_full_decode`` / ``complete_full_decode``: the stored-resolution lever, measured: where the
+  target plus the largest aug_crop zoom is at most half the stored size (224x224 from 640x480), the
+  loader decodes the JPEG at 1/2 (1/4, 1/8) with libjpeg-turbo's DCT scaling
+  (``views.reduced_decode_scale``); these two candidates are the same loader with
+  ``reduced_decode=False`` (full decode), so ``reduced_jpeg_gain`` is the lever's gain.
 * ``lean_stored_512`` / ``complete_stored_512``: the same sampling on a copy preprocessed with
   ``--max-side 512`` (``--data-root-512``; made automatically for the rendered default data).
 
@@ -53,20 +53,16 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from bench import _baseline
 from cut3r_data import imageio, open_processed
-from cut3r_data.geometry import scale_intrinsics
-from cut3r_data.imageio import cv2
 from cut3r_data.registry import get_sampling
 from cut3r_data.sampling import views
 from cut3r_data.sampling.finish import finish_views
 from cut3r_data.sampling.loader import SequenceDataset, Source, tune_allocator
-from cut3r_data.store import schema
 from preprocess.runner import run
 
 CONFIGS = {"224x224_4views": ((224, 224), 4), "512x384_16views": ((512, 384), 16)}
@@ -161,46 +157,6 @@ def _cand_finish(batch: list, device: str) -> Fn:
     return fn
 
 
-def reduced_scale(stored_wh: tuple[int, int], res: tuple[int, int], aug_crop: int = AUG_CROP) -> int:
-    """The largest libjpeg DCT reduction (1, 2, 4 or 8) that keeps the image at least as large as
-    the target plus the largest zoom, in both axes."""
-    need_w, need_h = res[0] + max(aug_crop - 1, 0), res[1] + max(aug_crop - 1, 0)
-    for s in (8, 4, 2):
-        if stored_wh[0] // s >= need_w and stored_wh[1] // s >= need_h:
-            return s
-    return 1
-
-
-_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-            8: cv2.IMREAD_REDUCED_COLOR_8}
-
-
-def _cand_manual(processed, plans: list, res: tuple[int, int], scale: int) -> Fn:
-    """Read + decode (rgb at 1/scale via DCT scaling) + lean ``make_view``, by hand."""
-    rng = np.random.default_rng(0)
-
-    def fn(k: int) -> None:
-        plan = plans[k % len(plans)]
-        jit, zoom = views.draw_jitter(rng), views.draw_zoom(rng, AUG_CROP)
-        ref = None
-        for u, p in plan:
-            row = processed.row_of(u, p)
-            data = np.frombuffer(processed.read_member(row, "rgb.jpg"), np.uint8)
-            bgr = cv2.imdecode(data, _REDUCED[scale])
-            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-            depth = schema.decode_member(schema.DEPTH_MEMBER, processed.read_member(row, schema.DEPTH_MEMBER))
-            K = processed._K[row]
-            if scale > 1:
-                h, w = rgb.shape[:2]
-                K = scale_intrinsics(K, w / depth.shape[1], h / depth.shape[0])
-                depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
-            f = SimpleNamespace(rgb=rgb, depth_m=depth, K=K, cam_to_world=processed._T[row])
-            v = views.make_view(f, res, rng, ref_cam_to_world=ref, jitter=jit, img_mask=True, ray_mask=False,
-                                reset=False, zoom=zoom, lean=True)
-            ref = v["ref_cam_to_world"] if ref is None else ref
-    return fn
-
-
 # ------------------------------------------------------------------------------ driver
 
 
@@ -262,10 +218,13 @@ def bench_config(name: str, res: tuple[int, int], nv: int, *, slug: str, ds_dir:
                       "lean_plus_finish": bytes_lean,
                       "complete": bytes_lean, "decode_only": bytes_lean}
     stored_wh = (index[0]["width"], index[0]["height"])
-    scale = reduced_scale(stored_wh, res)
-    if scale > 1:
-        fns["manual_lean"] = _cand_manual(processed, plans, res, 1)
-        fns[f"manual_lean_reduced_jpeg_{scale}"] = _cand_manual(processed, plans, res, scale)
+    scale = views.reduced_decode_scale(stored_wh, np.asarray(index[0]["K"], np.float64).reshape(3, 3), res, aug_crop=AUG_CROP)
+    if scale > 1:  # the reduced-decode lever is on by default: also measure the loader without it
+        fns["lean_full_decode"] = _cand_dataset(
+            SequenceDataset(src, resolutions=[res], num_views=nv, reduced_decode=False), keys)
+        fns["complete_full_decode"] = _cand_dataset(
+            SequenceDataset(src, resolutions=[res], num_views=nv, lean=False, reduced_decode=False), keys)
+        bytes_per_view.update({"lean_full_decode": bytes_lean, "complete_full_decode": bytes_lean})
     if ds512 is not None:
         src5 = [Source(slug, str(ds512), 1)]
         fns["lean_stored_512"] = _cand_dataset(SequenceDataset(src5, resolutions=[res], num_views=nv), keys)
@@ -297,7 +256,9 @@ def bench_config(name: str, res: tuple[int, int], nv: int, *, slug: str, ds_dir:
                                  **_spread([1000.0 / (r * nv) for r in per_round["finish"]], 2)}
     out["lean_vs_decode_only"] = ratio("lean", "decode_only")
     if scale > 1:
-        out["reduced_jpeg_gain"] = ratio(f"manual_lean_reduced_jpeg_{scale}", "manual_lean")
+        out["reduced_decode_scale"] = scale
+        out["reduced_jpeg_gain"] = {"lean": ratio("lean", "lean_full_decode"),
+                                    "complete": ratio("complete", "complete_full_decode")}
     tg = TARGETS.get(name, {})
     checks = {}
     for cand in ("complete", "lean"):

@@ -53,12 +53,29 @@ def encode_png(img: np.ndarray, level: int = 3) -> bytes:
     return buf.tobytes()
 
 
-def decode_rgb(data: bytes) -> np.ndarray:
-    """Encoded image bytes -> (H, W, 3) uint8 RGB. Raises ImageDecodeError."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+_REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def decode_rgb(data: bytes, reduce: int = 1) -> np.ndarray:
+    """Encoded image bytes -> (H, W, 3) uint8 RGB. Raises ImageDecodeError.
+
+    ``reduce`` = 2, 4 or 8 decodes a JPEG at 1/reduce of its size with libjpeg's DCT scaling
+    (``(ceil(H / r), ceil(W / r))``; reduced pixel ``i`` covers full pixels ``[r i, r i + r)``), at
+    ~1/3 of the full decode's cost for r = 2; other formats are decoded and then area-reduced.
+    """
+    buf = np.frombuffer(data, np.uint8)
+    if reduce == 1:
+        # The decoder writes RGB itself (OpenCV >= 4.10), saving the BGR -> RGB pass (bit-identical).
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR_RGB)
+        if img is None:
+            raise ImageDecodeError(f"{len(data)} bytes do not decode as an image")
+        return img
+    if reduce not in _REDUCED:
+        raise ValueError(f"reduce must be 1, 2, 4 or 8, got {reduce}")
+    img = cv2.imdecode(buf, _REDUCED[reduce])  # (OpenCV cannot combine REDUCED with COLOR_RGB)
     if img is None:
         raise ImageDecodeError(f"{len(data)} bytes do not decode as an image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)  # several times faster than a numpy [..., ::-1] copy
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def decode_gray(data: bytes) -> np.ndarray:

@@ -170,3 +170,29 @@ def test_posed_single_view_sources_are_sampled_as_videos(tmp_path):
     shards.write_frames(tmp_path / "mixed" / "smartportraits", "smartportraits", mixed)
     with pytest.raises(ValueError, match="mixes single-view scenes and posed scenes"):
         _loader(tmp_path / "mixed", ("smartportraits",), (6,))
+
+
+def test_reduced_jpeg_decode_changes_only_the_image(root):
+    """Where the target is at most half the stored size the loader decodes the JPEG reduced
+    (libjpeg DCT scaling): the geometry, depth and masks are those of the full decode, the image
+    is close to it, and ``reduced_decode=False`` turns the lever off."""
+    from cut3r_data.sampling import views
+
+    res = [(40, 28)]  # 2.2-2.4x below the 96x72 frames: decoded at 1/2
+    on = _loader(root, resolutions=res).dataset
+    off = _loader(root, resolutions=res, reduced_decode=False).dataset
+    ds = on._ds[0]
+    K, wh = ds.frame_geometry(ds.scene_ids()[0], 0)
+    assert views.reduced_decode_scale(wh, K, res[0], aug_crop=on.aug_crop) == 2
+    changed = 0
+    for key in [(0, 3, 0, 4, 11), (0, 17, 0, 3, 12), (0, 25, 0, 4, 13)]:
+        for a, b in zip(on[key], off[key]):
+            assert set(a) == set(b)
+            for k, va in a.items():
+                if k == "img_u8":
+                    d = np.abs(va.astype(np.int16) - b[k])
+                    assert d.mean() < 6, d.mean()
+                    changed += int(d.any())
+                elif isinstance(va, np.ndarray):
+                    assert np.array_equal(va, b[k]), k
+    assert changed > 0

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from cut3r_data.sampling.views import JITTER_OPS, Jitter, apply_jitter, hue_shift_u8
+from cut3r_data.sampling.views import JITTER_OPS, Jitter, apply_jitter, hue_shift_u8, jitter_deferred
 
 __all__ = ["finish_views", "complete_arrays", "complete_view_numpy", "jitter_torch", "model_image_torch",
            "pixel_grid", "pointmap_torch", "ray_map_torch"]
@@ -212,6 +212,19 @@ def pointmap_torch(depth: torch.Tensor, K: torch.Tensor,
     return pts, valid
 
 
+def _ray_frames(c2w: torch.Tensor, ref_c2w: torch.Tensor | None,
+                convention: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``R`` (B, 3, 3), ``t`` (B, 3) of ``inv(ref_c2w) @ c2w`` (float64, then float32) and
+    ``s = R^T o`` (B, 3) float32 with ``o = t`` (release) or 0 (correct)."""
+    T = c2w.to(torch.float64)
+    if ref_c2w is not None:
+        T = torch.linalg.inv(ref_c2w.to(torch.float64)) @ T
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    o = t if convention == "release" else torch.zeros_like(t)
+    s = (R.transpose(1, 2) @ o.unsqueeze(-1)).squeeze(-1).to(torch.float32)  # R^T o
+    return R.to(torch.float32), t.to(torch.float32), s
+
+
 def ray_map_torch(K: torch.Tensor, c2w: torch.Tensor, ref_c2w: torch.Tensor | None, hw: tuple[int, int],
                   convention: str = "release") -> torch.Tensor:
     """(B, H, W, 6) float32 ray maps relative to ``ref_c2w``; conventions as
@@ -226,13 +239,7 @@ def ray_map_torch(K: torch.Tensor, c2w: torch.Tensor, ref_c2w: torch.Tensor | No
         raise ValueError(f"convention must be 'release' or 'correct', got {convention!r}")
     H, W = int(hw[0]), int(hw[1])
     B = K.shape[0]
-    T = c2w.to(torch.float64)
-    if ref_c2w is not None:
-        T = torch.linalg.inv(ref_c2w.to(torch.float64)) @ T
-    R, t = T[:, :3, :3], T[:, :3, 3]
-    o = t if convention == "release" else torch.zeros_like(t)
-    s = (R.transpose(1, 2) @ o.unsqueeze(-1)).squeeze(-1).to(torch.float32)  # R^T o
-    R32, t32 = R.to(torch.float32), t.to(torch.float32)
+    R32, t32, s = _ray_frames(c2w, ref_c2w, convention)
     xn, yn = _normalised_grid(K, H, W)
     ex, ey, ez = xn + s[:, 0:1], yn + s[:, 1:2], 1.0 + s[:, 2:3]  # (B, W), (B, H), (B, 1)
     inv = (ex * ex).view(B, 1, W) + (ey * ey + ez * ez).view(B, H, 1)
@@ -257,15 +264,73 @@ def ray_map_torch(K: torch.Tensor, c2w: torch.Tensor, ref_c2w: torch.Tensor | No
 
 def complete_arrays(img_u8: torch.Tensor, jitter_params: torch.Tensor, jitter_order: torch.Tensor,
                     depth: torch.Tensor, K: torch.Tensor, c2w: torch.Tensor, ref_c2w: torch.Tensor | None,
-                    raymap_convention: str = "release") -> dict[str, torch.Tensor]:
+                    raymap_convention: str = "release", *, backend: str = "auto") -> dict[str, torch.Tensor]:
     """The per-pixel tensors of B views of one resolution: ``img`` (B, 3, H, W) float32 in [-1, 1]
     (jittered), ``pts3d`` (B, H, W, 3), ``valid_mask``, ``sky_mask`` (B, H, W) bool, ``ray_map``
-    (B, H, W, 6) relative to ``ref_c2w`` (None = ``c2w`` is relative already)."""
+    (B, H, W, 6) relative to ``ref_c2w`` (None = ``c2w`` is relative already).
+
+    ``backend``: ``"cpu"`` (CPU tensors only: OpenCV jitter, then the fused numba kernels of
+    :mod:`cut3r_data.kernels`, view by view, ~3x faster on one thread), ``"torch"`` (batched tensor
+    ops on any device), ``"auto"`` = ``"cpu"`` for CPU tensors, ``"torch"`` elsewhere. The two give
+    the same geometry and model image bit for bit (the same float32 operations in the same
+    order); jitter as :func:`jitter_torch` says.
+    """
+    if backend not in ("auto", "cpu", "torch"):
+        raise ValueError(f"backend must be 'auto', 'cpu' or 'torch', got {backend!r}")
+    on_cpu = img_u8.device.type == "cpu" and depth.device.type == "cpu"
+    if backend == "cpu" and not on_cpu:
+        raise ValueError("the 'cpu' backend needs CPU tensors")
+    if backend == "cpu" or (backend == "auto" and on_cpu):
+        return _complete_cpu(img_u8, jitter_params, jitter_order, depth, K, c2w, ref_c2w, raymap_convention)
     pts, valid = pointmap_torch(depth, K, c2w)
     H, W = depth.shape[-2:]
-    return {"img": model_image_torch(jitter_torch(img_u8, jitter_params, jitter_order)),
+    return {"img": model_image_torch(jitter_torch(img_u8, jitter_params, jitter_order, backend="torch")),
             "pts3d": pts, "valid_mask": valid, "sky_mask": depth < 0,
             "ray_map": ray_map_torch(K, c2w, ref_c2w, (H, W), raymap_convention)}
+
+
+#: ``float32(v) * float32(1 / 127.5) - 1`` per uint8 level: the model image of :func:`model_image_torch`.
+_MODEL_LUT = np.arange(256, dtype=np.float32) * np.float32(1.0 / 127.5) - np.float32(1.0)
+_MODEL_LUT.setflags(write=False)
+
+
+def _complete_cpu(img_u8: torch.Tensor, params: torch.Tensor, order: torch.Tensor, depth: torch.Tensor,
+                  K: torch.Tensor, c2w: torch.Tensor, ref_c2w: torch.Tensor | None,
+                  convention: str) -> dict[str, torch.Tensor]:
+    """:func:`complete_arrays` on CPU tensors, view by view (each view's working set stays in
+    cache): OpenCV jitter with its trailing lookup table folded into the model-image table, then
+    the numba kernels for the model image, pointmap, masks and ray map."""
+    from cut3r_data import kernels  # numba: imported only when used
+
+    if img_u8.dtype != torch.uint8 or img_u8.ndim != 4 or img_u8.shape[-1] != 3:
+        raise ValueError(f"img_u8 must be (N, H, W, 3) uint8, got {tuple(img_u8.shape)} {img_u8.dtype}")
+    B, H, W = depth.shape
+    imgs = img_u8.contiguous().numpy()
+    dep = depth.to(torch.float32).contiguous().numpy()
+    Kf = K.to(torch.float32).numpy()
+    Tp = c2w.to(torch.float32).numpy()
+    R32, t32, s32 = (x.numpy() for x in _ray_frames(c2w, ref_c2w, convention))
+    out = {"img": torch.empty((B, 3, H, W), dtype=torch.float32),
+           "pts3d": torch.empty((B, H, W, 3), dtype=torch.float32),
+           "valid_mask": torch.empty((B, H, W), dtype=torch.bool),
+           "sky_mask": torch.empty((B, H, W), dtype=torch.bool),
+           "ray_map": torch.empty((B, H, W, 6), dtype=torch.float32)}
+    o = {k: v.numpy() for k, v in out.items()}
+    u = np.arange(W, dtype=np.float32)
+    v = np.arange(H, dtype=np.float32)
+    pr, od = params.tolist(), order.tolist()
+    Tr = np.empty((3, 4), np.float32)
+    for i in range(B):
+        j = Jitter(*pr[i], order=tuple(JITTER_OPS[k] for k in od[i]))
+        x, lut = jitter_deferred(imgs[i], j)
+        kernels.lut_planes(np.ascontiguousarray(x), _MODEL_LUT if lut is None else _MODEL_LUT[lut], o["img"][i])
+        xn = (u - Kf[i, 0, 2]) / Kf[i, 0, 0]
+        yn = (v - Kf[i, 1, 2]) / Kf[i, 1, 1]
+        kernels.pointmap_rows(dep[i], xn, yn, np.ascontiguousarray(Tp[i, :3]), o["pts3d"][i],
+                              o["valid_mask"][i], o["sky_mask"][i])
+        Tr[:, :3], Tr[:, 3] = R32[i], t32[i]
+        kernels.ray_map_rows(xn, yn, Tr, s32[i], o["ray_map"][i])
+    return out
 
 
 def complete_view_numpy(view: dict[str, Any], raymap_convention: str = "release") -> dict[str, Any]:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -149,7 +149,7 @@ class SequenceDataset(Dataset):
     def __init__(self, sources: Sequence[Source], *, resolutions: Sequence[tuple[int, int]],
                  num_views: int, allow_repeat: bool = False, aug_crop: int = 16,
                  raymap_convention: str = "release", color_jitter: bool = True,
-                 max_failure_rate: float = 0.05, lean: bool = True) -> None:
+                 max_failure_rate: float = 0.05, lean: bool = True, reduced_decode: bool = True) -> None:
         if raymap_convention not in ("release", "correct"):
             raise ValueError(f"raymap_convention must be 'release' or 'correct', got {raymap_convention!r}")
         if num_views < 1 or not resolutions:
@@ -163,6 +163,7 @@ class SequenceDataset(Dataset):
         self.color_jitter = color_jitter
         self.max_failure_rate = max_failure_rate
         self.lean = lean
+        self.reduced_decode = reduced_decode
         self._ds: list[ProcessedDataset] = [open_processed(s.path) for s in self.sources]
         self.specs: list[SamplingSpec] = [self._spec_for(s, ds) for s, ds in zip(self.sources, self._ds)]
         self._scenes: list[list[_Scene]] = []
@@ -263,24 +264,21 @@ class SequenceDataset(Dataset):
         return video_positions(sc.n, start, n, spec, rng, allow_repeat=self.allow_repeat,
                                force_video=sc.is_dynamic, max_interval=mi)
 
-    def _depth_rules(self, spec: SamplingSpec, depth: np.ndarray | None, fg: np.ndarray | None,
-                     bg_drop: bool) -> np.ndarray | None:
-        if depth is None:
+    @staticmethod
+    def _depth_rules(spec: SamplingSpec, depth16: np.ndarray | None, has_foreground: bool,
+                     bg_drop: bool) -> views.DepthRules | None:
+        """The per-pixel depth rules of one frame, applied by ``make_view`` after the crop (see
+        :class:`cut3r_data.sampling.views.DepthRules`); the far percentile is taken here, on the
+        whole stored frame."""
+        if depth16 is None:
             return None
         if spec.sky_min is None and spec.depth_max is None and spec.far_percentile is None and not bg_drop:
-            return depth
-        d = depth.copy()
-        if spec.sky_min is not None:
-            d[d >= spec.sky_min] = schema.SKY_DEPTH
-        if spec.depth_max is not None:
-            d[d > spec.depth_max] = 0.0
+            return None
+        far = None
         if spec.far_percentile is not None:
-            v = d[d > 0]
-            if v.size:
-                d[d > np.percentile(v, spec.far_percentile)] = 0.0
-        if bg_drop and fg is not None:
-            d[~fg & (d > 0)] = 0.0
-        return d
+            far = views.far_threshold(depth16, spec.far_percentile, sky_min=spec.sky_min,
+                                      depth_max=spec.depth_max)
+        return views.DepthRules(spec.sky_min, spec.depth_max, far, bool(bg_drop and has_foreground))
 
     def _build(self, src: int, unit: int, resolution: tuple[int, int], n: int,
                rng: np.random.Generator) -> list[dict[str, Any]]:
@@ -308,21 +306,25 @@ class SequenceDataset(Dataset):
         for v, (s, p) in enumerate(picks):
             sc = scenes[s]
             try:
-                f = ds.read_frame(sc.uid, p, members=self.MEMBERS[:1] if sc.camera_only else self.MEMBERS)
+                scale = 1
+                if self.reduced_decode and not sc.camera_only:
+                    K, wh = ds.frame_geometry(sc.uid, p)
+                    scale = views.reduced_decode_scale(wh, K, resolution, aug_crop=self.aug_crop)
+                f = ds.read_frame(sc.uid, p, members=self.MEMBERS[:1] if sc.camera_only else self.MEMBERS,
+                                  depth_float16=True, rgb_reduce=scale)
             except READ_ERRORS as exc:
                 member = getattr(exc, "member", None)
                 exc.cut3r_where = (f"{self.sources[src].slug}:{sc.uid} position {p}"
                                    + (f" member {member}" if member else ""))
                 raise
-            depth = self._depth_rules(spec, f.depth_m, f.dynamic_mask, bg_drop)
-            if depth is not f.depth_m:
-                f = replace(f, depth_m=depth)
+            rules = self._depth_rules(spec, f.depth_m, f.dynamic_mask is not None, bg_drop)
             view = views.make_view(
                 f, resolution, rng, ref_cam_to_world=ref_pose, jitter=jitter,
                 img_mask=bool(img_mask[v]), ray_mask=bool(ray_mask[v]), reset=bool(sc.single_view),
                 raymap_convention=self.raymap_convention, aug_crop=self.aug_crop,
                 dataset=self.sources[src].slug, label=sc.uid, instance=str(f.frame_index),
-                quantile=spec.quantile, is_video=is_video, lean=self.lean)
+                quantile=spec.quantile, is_video=is_video, lean=self.lean, depth_rules=rules,
+                rgb_scale=scale)
             if ref_pose is None:
                 ref_pose = view["ref_cam_to_world"]  # float64 world pose of view 0
             out.append(view)

@@ -133,25 +133,31 @@ import numpy as np
 
 from cut3r_data.imageio import cv2
 from cut3r_data.geometry import scale_intrinsics
+from cut3r_data.store.schema import SKY_DEPTH
 
 __all__ = [
     "JITTER_OPS",
     "R_ROT_CW",
     "MIN_ROTATE_GAIN",
+    "MAX_BILINEAR_REDUCTION",
     "Cropped",
     "Jitter",
     "draw_zoom",
     "crop_resize",
+    "reduced_decode_scale",
     "pose_after_crop",
     "relative_pose",
     "hue_shift_u8",
     "draw_jitter",
     "apply_jitter",
+    "jitter_deferred",
     "to_model_image",
     "pointmap",
     "ray_map",
     "make_view",
     "collate_views",
+    "DepthRules",
+    "far_threshold",
 ]
 
 #: Camera rotation of a 90-degree clockwise image rotation: ``X_old = R_ROT_CW @ X_new``, so the new
@@ -161,6 +167,8 @@ R_ROT_CW.setflags(write=False)
 #: A crop rotation is used only if it keeps at least this factor more source pixels than the plain
 #: crop, i.e. when both the source and the target have long side / short side >= ~1.049.
 MIN_ROTATE_GAIN = 1.1
+#: Largest reduction left to bilinear resampling after a reduced JPEG decode (:func:`reduced_decode_scale`).
+MAX_BILINEAR_REDUCTION = 1.5
 #: Names of the four colour-jitter ops; :attr:`Jitter.order` is a permutation of them.
 JITTER_OPS = ("brightness", "contrast", "saturation", "hue")
 #: Bias that turns OpenCV's rounding saturate_cast into PIL's truncation (floor) for values >= 0.
@@ -236,14 +244,18 @@ def _rotate_cw(a: np.ndarray) -> np.ndarray:
     ``cv2.rotate`` is ~10x faster than numpy's strided copy of the rotated view (bool goes through
     a uint8 view, which OpenCV moves byte for byte).
     """
-    if a.dtype == np.bool_:
-        return cv2.rotate(a.view(np.uint8), cv2.ROTATE_90_CLOCKWISE).view(np.bool_)
+    if a.dtype in _BIT_VIEWS:
+        return cv2.rotate(a.view(_BIT_VIEWS[a.dtype]), cv2.ROTATE_90_CLOCKWISE).view(a.dtype)
     return cv2.rotate(a, cv2.ROTATE_90_CLOCKWISE)
+
+
+#: Arrays OpenCV cannot move by value are moved as unsigned integers of the same size (bit-exact).
+_BIT_VIEWS = {np.dtype(np.bool_): np.uint8, np.dtype(np.float16): np.uint16}
 
 
 def _nearest_crop(a: np.ndarray, size: tuple[int, int], x0: int, y0: int, W: int,
                   H: int) -> np.ndarray:
-    """Pixel-centre-exact nearest resize of an (h, w) float or bool array to ``size`` = (nw, nh),
+    """Pixel-centre-exact nearest resize of an (h, w) float, float16 or bool array to ``size`` = (nw, nh),
     then the (W, H) window at (x0, y0); C-contiguous.
 
     ``cv2.INTER_NEAREST_EXACT`` of the whole array is kept on purpose: it is ~1.5-2x faster than
@@ -252,12 +264,11 @@ def _nearest_crop(a: np.ndarray, size: tuple[int, int], x0: int, y0: int, W: int
     output centre falls exactly on a source pixel edge (OpenCV's fixed-point rounding sends some
     ties to the lower pixel; ``floor(x + 0.5)`` and warpAffine send them up).
     """
-    is_bool = a.dtype == np.bool_
+    dtype = a.dtype
     if a.shape[1] != size[0] or a.shape[0] != size[1]:
-        a = cv2.resize(a.view(np.uint8) if is_bool else a, size,
-                       interpolation=cv2.INTER_NEAREST_EXACT)
-    out = np.ascontiguousarray(a[y0:y0 + H, x0:x0 + W])
-    return out.view(np.bool_) if is_bool else out
+        a = cv2.resize(a.view(_BIT_VIEWS[dtype]) if dtype in _BIT_VIEWS else a, size,
+                       interpolation=cv2.INTER_NEAREST_EXACT).view(dtype)
+    return np.ascontiguousarray(a[y0:y0 + H, x0:x0 + W])
 
 
 def _area_then_linear(rgb: np.ndarray, A: tuple[float, float, float, float], W: int,
@@ -293,10 +304,53 @@ def _area_then_linear(rgb: np.ndarray, A: tuple[float, float, float, float], W: 
                           borderMode=cv2.BORDER_REPLICATE)
 
 
+def reduced_decode_scale(stored_wh: tuple[int, int], K: np.ndarray, resolution: tuple[int, int], *,
+                         aug_crop: int = 16, allow_rotate_crop: bool = True) -> int:
+    """The largest libjpeg DCT reduction ``S`` in (8, 4, 2) at which :func:`crop_resize` of an
+    image of ``stored_wh`` = (W0, H0) with intrinsics ``K`` to ``resolution`` samples the reduced
+    image at a spacing between 1 and :data:`MAX_BILINEAR_REDUCTION` reduced pixels for every
+    aug_crop zoom (1 when none qualifies): never enlarged, never aliased more than the full
+    path's bilinear step. 224x224 from 640x480 gives 2 (spacing 2.0-2.14 stored pixels). Decoding at 1/S then costs ~1/3 (S = 2) of a full decode, and the
+    libjpeg reduction is itself a low-pass of the S x S blocks."""
+    l, t, r, b = _pp_window(np.asarray(K, np.float64), int(stored_wh[0]), int(stored_wh[1]))
+    w, h = r - l, b - t
+    Wt, Ht = int(resolution[0]), int(resolution[1])
+    gain = math.exp(2 * min(abs(math.log(w / h)), abs(math.log(Wt / Ht))))
+    if allow_rotate_crop and (Wt - Ht) * (w - h) < 0 and gain >= MIN_ROTATE_GAIN:
+        w, h = h, w
+    k = max(int(aug_crop) - 1, 0)
+    s_hi = max((Wt + k) / w, (Ht + k) / h)  # the largest rescale factor any zoom gives
+    s_lo = max(Wt / w, Ht / h)  # and the smallest (zoom 0)
+    for S in (8, 4, 2):
+        # Never enlarge the reduced image, and leave at most a 1.5x reduction to the bilinear
+        # resampling (the full path box-filters larger ones): no more aliasing than the full path.
+        if s_hi * S <= 1.0 and s_lo * S * MAX_BILINEAR_REDUCTION >= 1.0:
+            return S
+    return 1
+
+
+def _reduced_sample(small: np.ndarray, S: int, K_src: np.ndarray, K: np.ndarray, origin: tuple[int, int],
+                    h_before_rotation: int | None, W: int, H: int) -> np.ndarray:
+    """(H, W, 3) uint8 of :func:`crop_resize`'s output grid sampled bilinearly from ``small``, the
+    1/S decode of the full image: output pixel -> (pp-cropped, rotated) source pixel by the two Ks,
+    undo the rotation (``u = v'``, ``v = h - 1 - u'``) and the crop origin, then full -> reduced
+    pixel centres ``(x + 0.5) / S - 0.5``; one ``cv2.warpAffine`` over the output pixels only."""
+    ax, ay = K_src[0, 0] / K[0, 0], K_src[1, 1] / K[1, 1]
+    bx, by = K_src[0, 2] - K[0, 2] * ax, K_src[1, 2] - K[1, 2] * ay
+    M = np.array([[ax, 0.0, bx], [0.0, ay, by]])
+    if h_before_rotation is not None:
+        M = np.array([M[1], [-M[0, 0], -M[0, 1], h_before_rotation - 1 - M[0, 2]]])
+    M[0, 2] += origin[0]
+    M[1, 2] += origin[1]
+    M = (M + np.array([[0.0, 0.0, 0.5], [0.0, 0.0, 0.5]])) / S - np.array([[0.0, 0.0, 0.5], [0.0, 0.0, 0.5]])
+    return cv2.warpAffine(small, M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
 def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolution: tuple[int, int],
                 rng: np.random.Generator, *, aug_crop: int = 16,
                 masks: Mapping[str, np.ndarray] | None = None, allow_rotate_crop: bool = True,
-                zoom: int | None = None) -> Cropped:
+                zoom: int | None = None, rgb_scale: int = 1) -> Cropped:
     """Crop and resize an image with its depth, masks and intrinsics to exactly ``resolution``.
 
     Steps (see the module docstring): principal-point-centred crop, optional 90-degree rotation
@@ -310,7 +364,8 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolu
 
     Args:
         rgb: (H0, W0, 3) uint8 RGB.
-        depth: (H0, W0) float32 planar depth (0 invalid, -1 sky), or None (camera-only).
+        depth: (H0, W0) float32 (or float16, converted after the crop) planar depth (0 invalid,
+            -1 sky), or None (camera-only).
         K: (3, 3) intrinsics in pixels, pixel-centre convention, zero skew.
         resolution: target ``(W, H)`` in pixels.
         rng: random generator (used only to draw the zoom when ``zoom`` is None and aug_crop > 1).
@@ -319,6 +374,12 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolu
         allow_rotate_crop: rotate the source 90 degrees clockwise when its orientation differs
             from the target's (portrait vs landscape; squares never rotate).
         zoom: a pre-drawn zoom k (:func:`draw_zoom`), overriding the draw.
+        rgb_scale: 1, or the factor ``S`` (2, 4, 8) by which ``rgb`` was decoded reduced
+            (libjpeg's DCT scaling, :func:`reduced_decode_scale`): ``rgb`` is then
+            ``(ceil(H0 / S), ceil(W0 / S), 3)`` while ``depth``, ``masks`` and ``K`` describe the
+            full ``(H0, W0)`` image (give ``depth`` or a mask so H0, W0 are known). The geometry
+            is that of the full image; the output pixels are sampled bilinearly from the reduced
+            image at the exact map (a reduced pixel ``i`` covers full pixels ``[S i, S i + S)``).
 
     Returns:
         :class:`Cropped` (rgb uint8 (H, W, 3), depth float32 (H, W) or None, K float64, masks,
@@ -331,6 +392,16 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolu
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
     H0, W0 = rgb.shape[:2]
+    rgb_scale = int(rgb_scale)
+    if rgb_scale != 1:
+        full = depth if depth is not None else next(iter((masks or {}).values()), None)
+        if rgb_scale not in (2, 4, 8) or full is None:
+            raise ValueError(f"rgb_scale must be 1, 2, 4 or 8 and needs depth or a mask for the full size, "
+                             f"got {rgb_scale}")
+        H0, W0 = np.shape(full)[:2]
+        if rgb.shape[:2] != (-(-H0 // rgb_scale), -(-W0 // rgb_scale)):
+            raise ValueError(f"rgb {rgb.shape[:2]} is not the 1/{rgb_scale} decode of a {(H0, W0)} image")
+        rgb_reduced = rgb
     if depth is not None and np.shape(depth) != (H0, W0):
         raise ValueError(f"depth shape {np.shape(depth)} != image shape {(H0, W0)}")
     masks = dict(masks or {})
@@ -345,8 +416,12 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolu
 
     # 1. principal-point-centred crop
     l, t, r, b = _pp_window(K, W0, H0)
-    rgb = rgb[t:b, l:r]
-    depth = None if depth is None else np.asarray(depth, np.float32)[t:b, l:r]
+    rgb = rgb[t:b, l:r] if rgb_scale == 1 else np.empty((b - t, r - l, 0), np.uint8)  # geometry only
+    if depth is not None:
+        depth = np.asarray(depth)
+        # float16 (the stored depth) is moved bit-exactly and converted after the crop: only the
+        # kept pixels are converted.
+        depth = (depth if depth.dtype == np.float16 else depth.astype(np.float32, copy=False))[t:b, l:r]
     masks = {k: np.asarray(m)[t:b, l:r] for k, m in masks.items()}
     K[0, 2] -= l
     K[1, 2] -= t
@@ -360,7 +435,7 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolu
     cam_rot = np.eye(3)
     if rotated:
         # clockwise: new pixel (u', v') = old pixel (u = v', v = h - 1 - u')
-        rgb = _rotate_cw(rgb)
+        rgb = _rotate_cw(rgb) if rgb_scale == 1 else np.empty((w, h, 0), np.uint8)
         depth = None if depth is None else _rotate_cw(depth)
         masks = {k: _rotate_cw(m) for k, m in masks.items()}
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -377,7 +452,7 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolu
     s = max(Wz / w, Hz / h)
     nw = max(Wz, math.floor(w * s + 1e-6))
     nh = max(Hz, math.floor(h * s + 1e-6))
-    K_src = K
+    K_src = K.copy()
     if (nw, nh) != (w, h):
         K = scale_intrinsics(K, nw / w, nh / h)
 
@@ -385,7 +460,9 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolu
     x0, y0 = (nw - Wt) // 2, (nh - Ht) // 2
     K[0, 2] -= x0
     K[1, 2] -= y0
-    if (nw, nh) == (w, h):
+    if rgb_scale != 1:
+        rgb = _reduced_sample(rgb_reduced, rgb_scale, K_src, K, (l, t), w if rotated else None, Wt, Ht)
+    elif (nw, nh) == (w, h):
         rgb = np.ascontiguousarray(rgb[y0:y0 + Ht, x0:x0 + Wt])
     elif s < 0.5 and (w % nw or h % nh):
         # Large fractional reduction: integer box filter + bilinear, evaluated only for the
@@ -405,6 +482,10 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolu
         rgb = np.ascontiguousarray(
             cv2.resize(rgb, (nw, nh), interpolation=interp)[y0:y0 + Ht, x0:x0 + Wt])
     depth = None if depth is None else _nearest_crop(depth, (nw, nh), x0, y0, Wt, Ht)
+    if depth is not None and depth.dtype == np.float16:
+        from cut3r_data.kernels import f16_to_f32  # numba: imported only when used
+
+        depth = f16_to_f32(depth)
     masks = {k: _nearest_crop(m, (nw, nh), x0, y0, Wt, Ht) for k, m in masks.items()}
     return Cropped(rgb=rgb, depth=depth, K=K, masks=masks, cam_rot=cam_rot, zoom=k_zoom,
                    rotated=rotated)
@@ -463,28 +544,54 @@ def hue_shift_u8(hue: float) -> int:
     return int(round(256.0 * float(hue))) % 256
 
 
-def _jitter_one(x: np.ndarray, j: Jitter) -> np.ndarray:
-    """Jitter one (H, W, 3) uint8 image (see :func:`apply_jitter`); may return ``x`` itself."""
+def jitter_deferred(x: np.ndarray, j: Jitter) -> tuple[np.ndarray, np.ndarray | None]:
+    """Jitter one (H, W, 3) uint8 image, leaving the trailing lookup tables unapplied.
+
+    Returns ``(y, lut)``: the jittered image is ``cv2.LUT(y, lut)`` (``y`` itself when ``lut`` is
+    None). Consecutive table ops are composed into one table (exact: uint8 -> uint8 maps), and a
+    table that would be the last pass is handed back, so a caller that converts the image anyway
+    (:func:`cut3r_data.sampling.finish.complete_arrays` on the CPU) folds it into that conversion.
+    A contrast op needs the mean of its input, so it first applies any pending table. ``y`` may be
+    ``x`` itself.
+    """
+    pending: np.ndarray | None = None
+
+    def flush(img: np.ndarray) -> np.ndarray:
+        nonlocal pending
+        if pending is not None:
+            img, pending = cv2.LUT(img, pending), None
+        return img
+
     for op in j.order:
         if op == "brightness":
             if j.brightness != 1.0:
-                x = cv2.LUT(x, _blend_lut(0.0, j.brightness))
+                tab = _blend_lut(0.0, j.brightness)
+                pending = tab if pending is None else tab[pending]
         elif op == "contrast":
             if j.contrast != 1.0:
+                x = flush(x)
                 mean = int(cv2.mean(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY))[0] + 0.5)
-                x = cv2.LUT(x, _blend_lut(mean, j.contrast))
+                pending = _blend_lut(mean, j.contrast)
         elif op == "saturation":
             if j.saturation != 1.0:
+                x = flush(x)
                 s = float(j.saturation)
                 grey = cv2.cvtColor(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
                 # round(y - 0.5 + 2^-10) = floor(y) except within 2^-10 below an integer
                 x = cv2.addWeighted(x, s, grey, 1.0 - s, _FLOOR_BIAS)
         elif (shift := hue_shift_u8(j.hue)) != 0:
+            x = flush(x)
             hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV_FULL)
             h = hsv[..., 0]
             h += np.uint8(shift)  # uint8 wrap-around = rotation on the 256-step hue circle
             x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL)
-    return x
+    return x, pending
+
+
+def _jitter_one(x: np.ndarray, j: Jitter) -> np.ndarray:
+    """Jitter one (H, W, 3) uint8 image (see :func:`apply_jitter`); may return ``x`` itself."""
+    y, lut = jitter_deferred(x, j)
+    return y if lut is None else cv2.LUT(y, lut)
 
 
 def apply_jitter(imgs: np.ndarray, jitter: Jitter | None) -> np.ndarray:
@@ -613,6 +720,75 @@ def ray_map(K: np.ndarray, cam_to_world: np.ndarray, ref_cam_to_world: np.ndarra
     return out
 
 
+# ------------------------------------------------------------------------------ depth rules
+
+
+def far_threshold(depth16: np.ndarray, percentile: float, *, sky_min: float | None = None,
+                  depth_max: float | None = None) -> np.float32 | None:
+    """``np.percentile(v, percentile)`` of the valid depth ``v`` of a float16 depth map after the
+    sky and range rules (``0 < d``, ``d < sky_min``, ``d <= depth_max``), bit for bit, or None when
+    no pixel is valid.
+
+    The two order statistics come from a count sort of the float16 bit patterns
+    (:func:`cut3r_data.kernels.positive_f16_order_stats`, ~0.4 ms instead of numpy's 3-7 ms
+    partial sort of a 640x480 map); the interpolation repeats numpy's ``method="linear"`` for a
+    Python-float ``q`` (numpy 2: virtual index ``(n - 1) q / 100`` in float64, then
+    ``a + (b - a) g``, or ``b - (b - a) (1 - g)`` for ``g >= 0.5``, in float32). The tests compare it
+    with ``np.percentile`` on maps with ties and with ``n - 1`` a multiple of 50.
+    """
+    from cut3r_data.kernels import positive_f16_order_stats  # numba: imported only when used
+
+    q = float(percentile) / 100.0
+    n, a, b = positive_f16_order_stats(
+        depth16, q, below=math.inf if sky_min is None else float(sky_min),
+        at_most=math.inf if depth_max is None else float(depth_max))
+    if n == 0:
+        return None
+    virtual = (n - 1) * q
+    a32, b32 = np.float32(a), np.float32(b)
+    if virtual >= n - 1:
+        return b32
+    gamma = float(virtual - math.floor(virtual))
+    diff = b32 - a32
+    return np.float32(b32 - diff * (1 - gamma)) if gamma >= 0.5 else np.float32(a32 + diff * gamma)
+
+
+@dataclass(frozen=True)
+class DepthRules:
+    """A dataset's load-time depth rules (:class:`cut3r_data.registry.SamplingSpec`), applied to
+    the cropped depth of one view by :meth:`apply`.
+
+    Every rule is per pixel, and the crop's nearest resampling only selects source pixels, so
+    applying them after the crop gives exactly the depth of applying them to the full frame first
+    (the release's order) while touching only the kept pixels; the one full-frame statistic, the
+    far percentile, is computed beforehand on the whole frame (:func:`far_threshold`).
+
+    Attributes:
+        sky_min: depth ``>= sky_min`` becomes sky (-1).
+        depth_max: depth ``> depth_max`` becomes invalid (0).
+        far: depth ``> far`` becomes invalid (the frame's percentile threshold).
+        drop_background: valid depth outside the frame's ``dynamic_mask`` becomes invalid.
+    """
+
+    sky_min: float | None = None
+    depth_max: float | None = None
+    far: np.float32 | None = None
+    drop_background: bool = False
+
+    def apply(self, depth: np.ndarray, foreground: np.ndarray | None) -> np.ndarray:
+        """Apply the rules in the release's order, in place on ``depth`` (H, W) float32 (which the
+        caller owns); ``foreground`` is the cropped dynamic mask (None: no background rule)."""
+        if self.sky_min is not None:
+            depth[depth >= self.sky_min] = SKY_DEPTH
+        if self.depth_max is not None:
+            depth[depth > self.depth_max] = 0.0
+        if self.far is not None:
+            depth[depth > self.far] = 0.0
+        if self.drop_background and foreground is not None:
+            depth[~foreground & (depth > 0)] = 0.0
+        return depth
+
+
 # ------------------------------------------------------------------------------ view dicts
 
 
@@ -621,7 +797,8 @@ def make_view(frame: Any, resolution: tuple[int, int], rng: np.random.Generator,
               ray_mask: bool, reset: bool, raymap_convention: str = "release", aug_crop: int = 16,
               zoom: int | None = None, dataset: str = "", label: str = "", instance: str = "",
               quantile: float = 1.0, is_video: bool | None = None, allow_rotate_crop: bool = True,
-              idx: tuple = (), lean: bool = False) -> dict[str, Any]:
+              idx: tuple = (), lean: bool = False, depth_rules: DepthRules | None = None,
+              rgb_scale: int = 1) -> dict[str, Any]:
     """Build one view dict (the release's per-view ``__getitem__`` output, CUT3R release
     ``src/dust3r/datasets/base/base_multiview_dataset.py``, in view 0's frame).
 
@@ -648,6 +825,10 @@ def make_view(frame: Any, resolution: tuple[int, int], rng: np.random.Generator,
             and ``jitter_order`` (4,) int64. ``lean=False`` runs the same completion
             (:func:`cut3r_data.sampling.finish.complete_view_numpy`) here, so both modes give the
             same views; random draws are identical in both modes.
+        depth_rules: the dataset's per-pixel depth rules, applied to the cropped depth (and the
+            cropped dynamic mask) before the frame's stored valid mask (:class:`DepthRules`).
+        rgb_scale: ``frame.rgb`` is the 1/rgb_scale decode of the stored image (passed to
+            :func:`crop_resize`).
 
     Returns:
         dict with numpy arrays / python scalars: ``img`` (3, H, W) float32 in [-1, 1];
@@ -666,7 +847,8 @@ def make_view(frame: Any, resolution: tuple[int, int], rng: np.random.Generator,
     masks = {name: m for name in ("dynamic_mask", "valid_mask")
              if (m := getattr(frame, name, None)) is not None}
     cr = crop_resize(frame.rgb, None if camera_only else depth_in, frame.K, resolution, rng,
-                     aug_crop=aug_crop, masks=masks, allow_rotate_crop=allow_rotate_crop, zoom=zoom)
+                     aug_crop=aug_crop, masks=masks, allow_rotate_crop=allow_rotate_crop, zoom=zoom,
+                     rgb_scale=rgb_scale)
     H, W = cr.rgb.shape[:2]
     # float64 until relative: the world pose of this view, then the pose relative to view 0
     pose = np.eye(4) if single_view else pose_after_crop(frame.cam_to_world, cr.cam_rot)
@@ -681,6 +863,10 @@ def make_view(frame: Any, resolution: tuple[int, int], rng: np.random.Generator,
     else:
         # No defensive copy: nothing below writes to the depth except the valid-mask path, which copies.
         depth = cr.depth.astype(np.float32, copy=False)
+        if depth_rules is not None:
+            if depth_in is not None and np.shares_memory(depth, depth_in):
+                depth = depth.copy()  # never write into the caller's frame
+            depth = depth_rules.apply(depth, cr.masks.get("dynamic_mask"))
         if "valid_mask" in cr.masks:
             depth = depth.copy()
             depth[~cr.masks["valid_mask"] & (depth > 0)] = 0.0

@@ -31,6 +31,7 @@ from typing import IO, Any
 import numpy as np
 import pyarrow.parquet as pq
 
+from cut3r_data import imageio
 from cut3r_data.store import schema
 from cut3r_data.store.schema import Frame, SceneMeta
 from cut3r_data.store.shards import INDEX_NAME, SCENES_NAME, checksums_name, member_column
@@ -159,6 +160,15 @@ class DatasetFrame(Frame):
         return self.scene.single_view
 
 
+def _decode_rgb(data: bytes, reduce: int) -> np.ndarray:
+    if reduce == 1:
+        return schema.decode_member("rgb.jpg", data)
+    try:
+        return imageio.decode_rgb(data, reduce)
+    except imageio.ImageDecodeError as exc:
+        raise schema.SchemaError(f"rgb.jpg: {exc}") from exc
+
+
 def _is_url(path: str) -> bool:
     return "://" in path and not path.startswith("file://")
 
@@ -198,6 +208,7 @@ class ProcessedDataset:
         self._K = index.column("K").combine_chunks().flatten().to_numpy().reshape(-1, 3, 3)
         self._T = index.column("cam_to_world").combine_chunks().flatten().to_numpy().reshape(-1, 4, 4)
         self._frame_index = index.column("frame_index").to_numpy()
+        self._wh = np.stack([index.column("width").to_numpy(), index.column("height").to_numpy()], 1)
         self._timestamp = index.column("timestamp").to_numpy(zero_copy_only=False)
         self._source = index.column("source").to_pylist()
         self._loc = {m: (index.column(f"{member_column(m)}_offset").to_numpy(),
@@ -312,7 +323,8 @@ class ProcessedDataset:
         return first + i
 
     def read_frame(self, scene_id: str, i: int,
-                   members: Sequence[str] = DEFAULT_MEMBERS, *, check: bool = True) -> DatasetFrame:
+                   members: Sequence[str] = DEFAULT_MEMBERS, *, check: bool = True,
+                   depth_float16: bool = False, rgb_reduce: int = 1) -> DatasetFrame:
         """Decode frame ``i`` (0-based position) of a scene.
 
         Args:
@@ -321,6 +333,11 @@ class ProcessedDataset:
             members: which members to read; ``rgb.jpg`` is always read. Leave depth out for
                 pose-only use.
             check: verify every member against the index's CRC32 (default).
+            depth_float16: return ``depth_m`` as the stored float16 array (read-only, no copy)
+                instead of a float32 copy; the training loader converts only the pixels it keeps.
+            rgb_reduce: decode ``rgb`` at 1/rgb_reduce (2, 4, 8; libjpeg DCT scaling, see
+                :func:`cut3r_data.imageio.decode_rgb`) while depth, masks and ``K`` stay at the
+                stored size: for :func:`cut3r_data.sampling.views.crop_resize` with ``rgb_scale``.
 
         Returns:
             The frame; ``depth_m`` is None for camera-only scenes (or when not requested).
@@ -339,8 +356,9 @@ class ProcessedDataset:
         depth = data.get(schema.DEPTH_MEMBER)
         ts = float(self._timestamp[row])
         return DatasetFrame(
-            rgb=schema.decode_member("rgb.jpg", data["rgb.jpg"]),
-            depth_m=None if depth is None else schema.decode_member(schema.DEPTH_MEMBER, depth),
+            rgb=_decode_rgb(data["rgb.jpg"], rgb_reduce),
+            depth_m=None if depth is None else (schema.decode_depth(depth) if depth_float16
+                                                else schema.decode_member(schema.DEPTH_MEMBER, depth)),
             K=self._K[row].copy(),
             cam_to_world=self._T[row].copy(),
             frame_index=int(self._frame_index[row]),
@@ -350,6 +368,11 @@ class ProcessedDataset:
             position=i,
             **masks,
         )
+
+    def frame_geometry(self, scene_id: str, i: int) -> tuple[np.ndarray, tuple[int, int]]:
+        """``(K, (width, height))`` of frame ``i`` from the index, without reading the frame."""
+        row = self.row_of(scene_id, i)
+        return self._K[row].copy(), (int(self._wh[row, 0]), int(self._wh[row, 1]))
 
     def scene_record(self, scene_id: str) -> dict[str, Any]:
         """The scenes-table row of a scene (flags, validation, covisibility lists)."""

@@ -43,6 +43,7 @@ member        content
 """
 from __future__ import annotations
 
+import functools
 import io
 import json
 import logging
@@ -65,6 +66,7 @@ __all__ = [
     "DEPTH_SOURCES",
     "MEMBERS",
     "DEPTH_MEMBER",
+    "decode_depth",
     "MAX_META_BYTES",
     "Frame",
     "SceneMeta",
@@ -331,6 +333,51 @@ def encode_frame(frame: Frame, scene: SceneMeta) -> list[tuple[str, bytes]]:
     return out
 
 
+@functools.lru_cache(maxsize=64)
+def _npy_header(prefix: bytes) -> tuple[int, np.dtype, tuple[int, ...], bool]:
+    """(data offset, dtype, shape, fortran_order) of an ``.npy`` header, parsed by numpy's own
+    ``read_array_header_*`` and cached: every depth member of a dataset has the same header, and
+    parsing it (a ``literal_eval``) costs more than the rest of the decode."""
+    fp = io.BytesIO(prefix)
+    version = np.lib.format.read_magic(fp)
+    reader = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+    if version not in reader:
+        raise ValueError(f"unsupported .npy version {version}")
+    shape, fortran, dtype = reader[version](fp)
+    return fp.tell(), dtype, tuple(shape), bool(fortran)
+
+
+def decode_depth(data: bytes) -> np.ndarray:
+    """The float16 (H, W) array of a ``depth.npy.zst`` member, read-only, without a copy.
+
+    Raises:
+        SchemaError: the bytes do not decode, or the array is not 2-D float16.
+    """
+    try:
+        size = zstandard.frame_content_size(data)
+    except zstandard.ZstdError as exc:
+        raise SchemaError(f"{DEPTH_MEMBER} does not decode: {exc}") from exc
+    if size < 0 or size > MAX_DEPTH_BYTES:
+        raise SchemaError(f"{DEPTH_MEMBER} declares {size} bytes (unknown or above the "
+                          f"{MAX_DEPTH_BYTES} bound)")
+    try:
+        raw = zstandard.ZstdDecompressor().decompress(data)
+        if raw[:6] != b"\x93NUMPY" or len(raw) < 12:
+            raise ValueError("not an .npy file")
+        hlen = int.from_bytes(raw[8:10], "little") + 10 if raw[6] == 1 else int.from_bytes(raw[8:12], "little") + 12
+        offset, dtype, shape, fortran = _npy_header(bytes(raw[:hlen]))
+    except (ValueError, OSError, EOFError, zstandard.ZstdError) as exc:
+        raise SchemaError(f"{DEPTH_MEMBER} does not decode: {exc}") from exc
+    if dtype != np.float16 or len(shape) != 2 or fortran:
+        raise SchemaError(f"{DEPTH_MEMBER} must be 2-D C-order float16, got {dtype} {shape}"
+                          f"{' (Fortran order)' if fortran else ''}")
+    count = shape[0] * shape[1]
+    if len(raw) != offset + 2 * count:
+        raise SchemaError(f"{DEPTH_MEMBER} does not decode: {len(raw) - offset} data bytes for a {shape} "
+                          f"float16 array")
+    return np.frombuffer(raw, np.float16, count=count, offset=offset).reshape(shape)
+
+
 def decode_member(suffix: str, data: bytes) -> Any:
     """Decode one member's bytes (see the module docstring for each encoding).
 
@@ -343,17 +390,7 @@ def decode_member(suffix: str, data: bytes) -> Any:
         except imageio.ImageDecodeError as exc:
             raise SchemaError(f"rgb.jpg: {exc}") from exc
     if suffix == DEPTH_MEMBER:
-        try:
-            size = zstandard.frame_content_size(data)
-            if size < 0 or size > MAX_DEPTH_BYTES:
-                raise SchemaError(f"{DEPTH_MEMBER} declares {size} bytes (unknown or above the "
-                                  f"{MAX_DEPTH_BYTES} bound)")
-            arr = np.load(io.BytesIO(zstandard.ZstdDecompressor().decompress(data)), allow_pickle=False)
-        except (ValueError, OSError, EOFError, zstandard.ZstdError) as exc:
-            raise SchemaError(f"{DEPTH_MEMBER} does not decode: {exc}") from exc
-        if arr.dtype != np.float16 or arr.ndim != 2:
-            raise SchemaError(f"{DEPTH_MEMBER} must be 2-D float16, got {arr.dtype} {arr.shape}")
-        return arr.astype(np.float32)
+        return decode_depth(data).astype(np.float32)
     if suffix in _MASK_MEMBERS.values():
         try:
             return imageio.decode_gray(data) > 127

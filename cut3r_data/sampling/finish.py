@@ -36,7 +36,7 @@ import torch
 from cut3r_data.sampling.views import JITTER_OPS, Jitter, apply_jitter, hue_shift_u8, jitter_deferred
 
 __all__ = ["finish_views", "complete_arrays", "complete_view_numpy", "jitter_torch", "model_image_torch",
-           "pixel_grid", "pointmap_torch", "ray_map_torch"]
+           "pixel_grid", "pointmap_torch", "ray_map_torch", "complete_numpy"]
 
 #: OpenCV's fixed-point RGB -> grey weights (ITU-R 601, 14 fractional bits), as ``cv2.COLOR_RGB2GRAY``.
 _GREY_W = (4899, 9617, 1868)
@@ -221,7 +221,8 @@ def _ray_frames(c2w: torch.Tensor, ref_c2w: torch.Tensor | None,
         T = torch.linalg.inv(ref_c2w.to(torch.float64)) @ T
     R, t = T[:, :3, :3], T[:, :3, 3]
     o = t if convention == "release" else torch.zeros_like(t)
-    s = (R.transpose(1, 2) @ o.unsqueeze(-1)).squeeze(-1).to(torch.float32)  # R^T o
+    # R^T o written out (not a batched matmul), so the numpy twin rounds identically
+    s = (R[:, 0, :] * o[:, 0:1] + R[:, 1, :] * o[:, 1:2] + R[:, 2, :] * o[:, 2:3]).to(torch.float32)
     return R.to(torch.float32), t.to(torch.float32), s
 
 
@@ -297,54 +298,81 @@ _MODEL_LUT.setflags(write=False)
 def _complete_cpu(img_u8: torch.Tensor, params: torch.Tensor, order: torch.Tensor, depth: torch.Tensor,
                   K: torch.Tensor, c2w: torch.Tensor, ref_c2w: torch.Tensor | None,
                   convention: str) -> dict[str, torch.Tensor]:
-    """:func:`complete_arrays` on CPU tensors, view by view (each view's working set stays in
-    cache): OpenCV jitter with its trailing lookup table folded into the model-image table, then
-    the numba kernels for the model image, pointmap, masks and ray map."""
-    from cut3r_data import kernels  # numba: imported only when used
-
+    """:func:`complete_arrays` on CPU tensors: :func:`complete_numpy` into torch-owned outputs."""
     if img_u8.dtype != torch.uint8 or img_u8.ndim != 4 or img_u8.shape[-1] != 3:
         raise ValueError(f"img_u8 must be (N, H, W, 3) uint8, got {tuple(img_u8.shape)} {img_u8.dtype}")
     B, H, W = depth.shape
-    imgs = img_u8.contiguous().numpy()
-    dep = depth.to(torch.float32).contiguous().numpy()
-    Kf = K.to(torch.float32).numpy()
-    Tp = c2w.to(torch.float32).numpy()
-    R32, t32, s32 = (x.numpy() for x in _ray_frames(c2w, ref_c2w, convention))
     out = {"img": torch.empty((B, 3, H, W), dtype=torch.float32),
            "pts3d": torch.empty((B, H, W, 3), dtype=torch.float32),
            "valid_mask": torch.empty((B, H, W), dtype=torch.bool),
            "sky_mask": torch.empty((B, H, W), dtype=torch.bool),
            "ray_map": torch.empty((B, H, W, 6), dtype=torch.float32)}
-    o = {k: v.numpy() for k, v in out.items()}
+    complete_numpy(img_u8.contiguous().numpy(), params.numpy(), order.numpy(),
+                   depth.to(torch.float32).contiguous().numpy(), K.numpy(), c2w.numpy(),
+                   None if ref_c2w is None else ref_c2w.numpy(), convention,
+                   out={k: v.numpy() for k, v in out.items()})
+    return out
+
+
+def _ray_frames_numpy(c2w: np.ndarray, ref_c2w: np.ndarray | None,
+                      convention: str) -> tuple[np.ndarray, np.ndarray]:
+    """numpy twin of :func:`_ray_frames` (float64, then float32): ``[R | t]`` (B, 3, 4) of
+    ``inv(ref_c2w) @ c2w`` and ``s = R^T o`` (B, 3)."""
+    T = np.asarray(c2w, np.float64)
+    if ref_c2w is not None:
+        T = np.linalg.inv(np.asarray(ref_c2w, np.float64)) @ T
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    o = t if convention == "release" else np.zeros_like(t)
+    s = R[:, 0, :] * o[:, 0:1] + R[:, 1, :] * o[:, 1:2] + R[:, 2, :] * o[:, 2:3]  # R^T o, as _ray_frames
+    return np.ascontiguousarray(T[:, :3, :4], dtype=np.float32), s.astype(np.float32)
+
+
+def complete_numpy(img_u8: np.ndarray, params: np.ndarray, order: np.ndarray, depth: np.ndarray,
+                   K: np.ndarray, c2w: np.ndarray, ref_c2w: np.ndarray | None, convention: str = "release",
+                   *, out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """The CPU completion of B views, on numpy arrays (no torch): view by view (each view's working
+    set stays in cache), the OpenCV jitter with its trailing lookup table folded into the
+    model-image table, then the numba kernels of :mod:`cut3r_data.kernels` for the model image,
+    pointmap, masks and ray map. Shapes and keys as :func:`complete_arrays`; ``out`` = arrays to
+    fill (allocated when None)."""
+    from cut3r_data import kernels  # numba: imported only when used
+
+    if convention not in ("release", "correct"):
+        raise ValueError(f"convention must be 'release' or 'correct', got {convention!r}")
+    B, H, W = depth.shape
+    if out is None:
+        out = {"img": np.empty((B, 3, H, W), np.float32), "pts3d": np.empty((B, H, W, 3), np.float32),
+               "valid_mask": np.empty((B, H, W), np.bool_), "sky_mask": np.empty((B, H, W), np.bool_),
+               "ray_map": np.empty((B, H, W, 6), np.float32)}
+    Kf = np.asarray(K, np.float32)
+    Tp = np.ascontiguousarray(np.asarray(c2w)[:, :3, :4], dtype=np.float32)
+    Tr, s32 = _ray_frames_numpy(c2w, ref_c2w, convention)
     u = np.arange(W, dtype=np.float32)
     v = np.arange(H, dtype=np.float32)
-    pr, od = params.tolist(), order.tolist()
-    Tr = np.empty((3, 4), np.float32)
+    pr, od = np.asarray(params).tolist(), np.asarray(order).tolist()
+    dep = np.ascontiguousarray(depth, dtype=np.float32)
     for i in range(B):
         j = Jitter(*pr[i], order=tuple(JITTER_OPS[k] for k in od[i]))
-        x, lut = jitter_deferred(imgs[i], j)
-        kernels.lut_planes(np.ascontiguousarray(x), _MODEL_LUT if lut is None else _MODEL_LUT[lut], o["img"][i])
+        x, lut = jitter_deferred(img_u8[i], j)
+        kernels.lut_planes(np.ascontiguousarray(x), _MODEL_LUT if lut is None else _MODEL_LUT[lut], out["img"][i])
         xn = (u - Kf[i, 0, 2]) / Kf[i, 0, 0]
         yn = (v - Kf[i, 1, 2]) / Kf[i, 1, 1]
-        kernels.pointmap_rows(dep[i], xn, yn, np.ascontiguousarray(Tp[i, :3]), o["pts3d"][i],
-                              o["valid_mask"][i], o["sky_mask"][i])
-        Tr[:, :3], Tr[:, 3] = R32[i], t32[i]
-        kernels.ray_map_rows(xn, yn, Tr, s32[i], o["ray_map"][i])
+        kernels.pointmap_rows(dep[i], xn, yn, Tp[i], out["pts3d"][i], out["valid_mask"][i], out["sky_mask"][i])
+        kernels.ray_map_rows(xn, yn, Tr[i], s32[i], out["ray_map"][i])
     return out
 
 
 def complete_view_numpy(view: dict[str, Any], raymap_convention: str = "release") -> dict[str, Any]:
     """Complete one lean (unbatched, numpy) view dict in place on the CPU and return it: what a
-    loader worker runs for ``lean=False`` (the same :func:`complete_arrays` as :func:`finish_views`).
-    ``camera_pose`` must be relative to view 0 (ray maps are taken relative to the identity)."""
-    img = torch.from_numpy(view.pop("img_u8"))[None]
-    params = torch.from_numpy(view.pop("jitter_params"))[None]
-    order = torch.from_numpy(view.pop("jitter_order"))[None]
-    depth = torch.from_numpy(np.ascontiguousarray(view["depthmap"]))[None]
-    K = torch.from_numpy(view["camera_intrinsics"])[None]
-    c2w = torch.from_numpy(view["camera_pose"])[None]
-    done = complete_arrays(img, params, order, depth, K, c2w, None, raymap_convention)
-    view.update({k: t[0].numpy() for k, t in done.items()})
+    loader worker runs for ``lean=False`` (:func:`complete_numpy`, the code :func:`finish_views`
+    runs on CPU tensors). ``camera_pose`` must be relative to view 0 (ray maps are taken relative
+    to the identity)."""
+    img = view.pop("img_u8")[None]
+    params = view.pop("jitter_params")[None]
+    order = view.pop("jitter_order")[None]
+    done = complete_numpy(img, params, order, view["depthmap"][None], view["camera_intrinsics"][None],
+                          view["camera_pose"][None], None, raymap_convention)
+    view.update({k: a[0] for k, a in done.items()})
     return view
 
 

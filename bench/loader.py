@@ -22,6 +22,8 @@ Candidates (one function each, ``_cand_*``):
   what a CPU-only run costs per view, comparable with ``release`` and ``complete``.
 * ``complete``: ``SequenceDataset`` with ``lean=False`` (complete views in the worker).
 * ``decode_only``: reading and decoding the same members of the same frames (the ceiling).
+* ``finish_cpu_stages_ms_per_view``: the CPU completion's stages (jitter, model image, pointmap
+  and masks, ray map) timed apart on the same views: where ``finish`` spends its time.
 * ``finish``: ``finish_views`` alone on one collated lean sample (``ms_per_view``), on
   ``--finish-device`` (CUDA time includes the host-to-device copy and a synchronise).
 * ``lean_full_decode`` / ``complete_full_decode``: the stored-resolution lever, measured: where the
@@ -157,6 +159,45 @@ def _cand_finish(batch: list, device: str) -> Fn:
     return fn
 
 
+def finish_parts(batch: list, rounds: int, seconds: float) -> dict[str, dict[str, float]]:
+    """Where the CPU completion's time goes: ms per view of each stage of
+    :func:`cut3r_data.sampling.finish.complete_numpy` (jitter, model image, pointmap + masks, ray
+    map) on the views of one collated lean sample, min / median / max over interleaved rounds."""
+    from cut3r_data import kernels
+    from cut3r_data.sampling.finish import _MODEL_LUT, _ray_frames_numpy
+
+    vs = [{k: (t[0].numpy() if hasattr(t, "numpy") else t[0]) for k, t in v.items()
+           if k in ("img_u8", "jitter_params", "jitter_order", "depthmap", "camera_intrinsics", "camera_pose")}
+          for v in batch]
+    H, W = vs[0]["depthmap"].shape
+    prep = []
+    for v in vs:
+        j = views.Jitter(*v["jitter_params"].tolist(),
+                         order=tuple(views.JITTER_OPS[k] for k in v["jitter_order"].tolist()))
+        K = v["camera_intrinsics"]
+        xn = (np.arange(W, dtype=np.float32) - K[0, 2]) / K[0, 0]
+        yn = (np.arange(H, dtype=np.float32) - K[1, 2]) / K[1, 1]
+        Tr, s = _ray_frames_numpy(v["camera_pose"][None], None, "release")
+        prep.append((j, xn, yn, np.ascontiguousarray(v["camera_pose"][:3, :4], np.float32), Tr[0], s[0]))
+    img, pts = np.empty((3, H, W), np.float32), np.empty((H, W, 3), np.float32)
+    va, sk, ray = np.empty((H, W), np.bool_), np.empty((H, W), np.bool_), np.empty((H, W, 6), np.float32)
+    jit = [views.jitter_deferred(v["img_u8"], p[0]) for v, p in zip(vs, prep)]
+    stages = {
+        "jitter": lambda i: views.jitter_deferred(vs[i]["img_u8"], prep[i][0]),
+        "model_image": lambda i: kernels.lut_planes(np.ascontiguousarray(jit[i][0]), _MODEL_LUT if jit[i][1] is None
+                                                    else _MODEL_LUT[jit[i][1]], img),
+        "pointmap_and_masks": lambda i: kernels.pointmap_rows(vs[i]["depthmap"], prep[i][1], prep[i][2],
+                                                              prep[i][3], pts, va, sk),
+        "ray_map": lambda i: kernels.ray_map_rows(prep[i][1], prep[i][2], prep[i][4], prep[i][5], ray),
+    }
+    per: dict[str, list[float]] = {k: [] for k in stages}
+    for _ in range(rounds):
+        for name, fn in stages.items():
+            per[name].append(1000.0 / (len(vs) * _timed(lambda k, fn=fn: [fn(i) for i in range(len(vs))],
+                                                        seconds / (rounds * len(stages)))))
+    return {k: _spread(v, 3) for k, v in per.items()}
+
+
 # ------------------------------------------------------------------------------ driver
 
 
@@ -252,6 +293,8 @@ def bench_config(name: str, res: tuple[int, int], nv: int, *, slug: str, ds_dir:
     def ratio(a: str, b: str) -> dict[str, float]:
         return _spread([x / y for x, y in zip(per_round[a], per_round[b])], 3)
 
+    out["finish_cpu_stages_ms_per_view"] = finish_parts(views.collate_views([timed[keys[0]]]), rounds,
+                                                        min(seconds, 3.0))
     out["finish_ms_per_view"] = {"device": device,
                                  **_spread([1000.0 / (r * nv) for r in per_round["finish"]], 2)}
     out["lean_vs_decode_only"] = ratio("lean", "decode_only")

@@ -160,13 +160,15 @@ def test_decode_depth_is_the_stored_array_without_a_copy():
     # a second frame with the same header (the cached parse) decodes its own values
     d2 = d + np.float16(1)
     assert np.array_equal(schema.decode_depth(_npy_zst(d2)), d2)
+    # a column-major file (np.save of a Fortran-order array) decodes to the same values, C-order
+    f = schema.decode_depth(_npy_zst(np.asfortranarray(d)))
+    assert f.flags.c_contiguous and np.array_equal(f, d)
 
 
 @pytest.mark.parametrize("bad,match", [
     (lambda: b"not zstd at all", "does not decode"),
-    (lambda: _npy_zst(np.zeros((4, 5), np.float32)), "must be 2-D C-order float16"),
-    (lambda: _npy_zst(np.zeros((4, 5, 2), np.float16)), "must be 2-D C-order float16"),
-    (lambda: _npy_zst(np.asfortranarray(np.zeros((4, 5), np.float16))), "Fortran"),
+    (lambda: _npy_zst(np.zeros((4, 5), np.float32)), "must be 2-D float16"),
+    (lambda: _npy_zst(np.zeros((4, 5, 2), np.float16)), "must be 2-D float16"),
     (lambda: zstandard.ZstdCompressor(write_content_size=True).compress(b"\x93NUMPY garbage here"),
      "does not decode"),
     (lambda: zstandard.ZstdCompressor(write_content_size=True).compress(

@@ -6,17 +6,22 @@ per-pixel tensors of a complete view (``img`` in [-1, 1], ``pts3d``, ``valid_mas
 ``sky_mask``, ``ray_map``; the keys of the release's ``__getitem__`` output, CUT3R release
 ``src/dust3r/datasets/base/base_multiview_dataset.py``) batched on the training device.
 
-One code path everywhere: :func:`complete_arrays` is what :func:`finish_views` runs on a batch
-and what :func:`cut3r_data.sampling.views.make_view` runs on one view in a loader worker
-(``lean=False``), so the two cannot drift apart.
+One code path everywhere: :func:`complete_arrays` is what :func:`finish_views` runs on a batch;
+on CPU tensors it is :func:`complete_numpy`, which is also what
+:func:`cut3r_data.sampling.views.make_view` runs on one view in a loader worker (``lean=False``),
+so the two cannot drift apart.
 
-* **Jitter** stays in uint8 (:func:`jitter_torch`). On a CPU tensor it runs the OpenCV
-  implementation :func:`cut3r_data.sampling.views.apply_jitter` image by image (lookup tables,
-  one blend, OpenCV's HSV conversion); on any other device a torch transcription of the same
-  integer arithmetic, batched (float rounding differs at single pixels: the tests bound the
-  mean difference between the two to 0.05 grey levels).
-* **Pointmaps and ray maps** are float32, vectorised over the whole batch, with the pixel grid of
-  each resolution cached per device (:func:`pixel_grid`). Poses are relative to view 0
+* **Jitter** stays in uint8 (:func:`jitter_torch`). On the CPU it is the OpenCV implementation
+  :func:`cut3r_data.sampling.views.jitter_deferred` image by image (lookup tables, one blend,
+  OpenCV's HSV conversion; consecutive tables composed, a trailing table folded into the
+  model-image conversion); on any other device a torch transcription of the same integer
+  arithmetic, batched (float rounding differs at single pixels: the tests bound the mean
+  difference between the two to 0.05 grey levels).
+* **Pointmaps and ray maps** are float32. On CPU tensors (and in loader workers, ``lean=False``)
+  :func:`complete_numpy` runs the fused numba kernels of :mod:`cut3r_data.kernels` view by view;
+  elsewhere the batched torch kernels :func:`pointmap_torch` / :func:`ray_map_torch` run, with the
+  pixel grid of each resolution cached per device (:func:`pixel_grid`). Both perform the same
+  float32 operations in the same order and agree bit for bit (tests). Poses are relative to view 0
   (:func:`cut3r_data.sampling.views.make_view` forms them in float64), so float32 keeps
   millimetres even where the dataset's world frame is kilometres away.
 * The ray-map norm needs no per-pixel rotation: ``|R d + o| = |d + R^T o|`` for a rotation

@@ -142,6 +142,16 @@ class SequenceDataset(Dataset):
             jittered float image are built batched on the training device by
             :func:`cut3r_data.sampling.finish.finish_views` (:class:`SequenceLoader` does it). False builds
             complete views in the worker (same values; slower per worker).
+        reduced_decode: decode the JPEG at 1/2, 1/4 or 1/8 with libjpeg's DCT scaling where the
+            target is that much smaller than the stored frame for every zoom
+            (:func:`cut3r_data.sampling.views.reduced_decode_scale`; ``docs/sampling.md`` D17).
+            Only the image changes (by under a grey level on average); False decodes in full.
+
+    The dataset's depth rules (:class:`cut3r_data.registry.SamplingSpec` ``sky_min``,
+    ``depth_max``, ``far_percentile``, background masking) are applied to the cropped depth
+    (:class:`cut3r_data.sampling.views.DepthRules`), with the percentile taken on the whole stored
+    frame by a float16 count sort: the same depth as applying them to the full frame first, at a
+    fraction of the cost.
     """
 
     MEMBERS = ("rgb.jpg", schema.DEPTH_MEMBER, "dynamic.png")

@@ -348,7 +348,8 @@ def _npy_header(prefix: bytes) -> tuple[int, np.dtype, tuple[int, ...], bool]:
 
 
 def decode_depth(data: bytes) -> np.ndarray:
-    """The float16 (H, W) array of a ``depth.npy.zst`` member, read-only, without a copy.
+    """The float16 (H, W) C-order array of a ``depth.npy.zst`` member, read-only and without a copy
+    (a Fortran-order file is copied once).
 
     Raises:
         SchemaError: the bytes do not decode, or the array is not 2-D float16.
@@ -368,14 +369,16 @@ def decode_depth(data: bytes) -> np.ndarray:
         offset, dtype, shape, fortran = _npy_header(bytes(raw[:hlen]))
     except (ValueError, OSError, EOFError, zstandard.ZstdError) as exc:
         raise SchemaError(f"{DEPTH_MEMBER} does not decode: {exc}") from exc
-    if dtype != np.float16 or len(shape) != 2 or fortran:
-        raise SchemaError(f"{DEPTH_MEMBER} must be 2-D C-order float16, got {dtype} {shape}"
-                          f"{' (Fortran order)' if fortran else ''}")
+    if dtype != np.float16 or len(shape) != 2:
+        raise SchemaError(f"{DEPTH_MEMBER} must be 2-D float16, got {dtype} {shape}")
     count = shape[0] * shape[1]
     if len(raw) != offset + 2 * count:
         raise SchemaError(f"{DEPTH_MEMBER} does not decode: {len(raw) - offset} data bytes for a {shape} "
                           f"float16 array")
-    return np.frombuffer(raw, np.float16, count=count, offset=offset).reshape(shape)
+    arr = np.frombuffer(raw, np.float16, count=count, offset=offset)
+    if fortran:  # a column-major file (np.save of a transposed array): one C-order copy
+        return np.ascontiguousarray(arr.reshape(shape[::-1]).T)
+    return arr.reshape(shape)
 
 
 def decode_member(suffix: str, data: bytes) -> Any:

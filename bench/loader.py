@@ -1,6 +1,7 @@
 """Training-loader throughput per worker process, printed as JSON.
 
-    python -m bench.loader [--data-root ROOT --slug SLUG] [--data-root-512 ROOT512] [--seconds 3]
+    python -m bench.loader [--data-root ROOT --slug SLUG] [--data-root-512 ROOT512]
+                           [--data-root-320 ROOT320] [--seconds 3]
                            [--rounds 3] [--finish-device cpu|cuda]
 
 Everything runs in one process on one thread (a DataLoader worker does exactly this work), for
@@ -31,6 +32,8 @@ Candidates (one function each, ``_cand_*``):
   loader decodes the JPEG at 1/2 (1/4, 1/8) with libjpeg-turbo's DCT scaling
   (``views.reduced_decode_scale``); these two candidates are the same loader with
   ``reduced_decode=False`` (full decode), so ``reduced_jpeg_gain`` is the lever's gain.
+* ``lean_stored_320`` / ``complete_stored_320``: likewise with ``--max-side 320``
+  (``--data-root-320``), at 224x224 only: storing at a low-resolution stage's size.
 * ``lean_stored_512`` / ``complete_stored_512``: the same sampling on a copy preprocessed with
   ``--max-side 512`` (``--data-root-512``; made automatically for the rendered default data).
 
@@ -217,7 +220,7 @@ def _per_file_copy(ds, out: Path) -> None:
                                  "png", "npy")
 
 
-def bench_config(name: str, res: tuple[int, int], nv: int, *, slug: str, ds_dir: Path, ds512: Path | None,
+def bench_config(name: str, res: tuple[int, int], nv: int, *, slug: str, ds_dir: Path, stored: dict[str, Path],
                  pf_root: Path, processed, index: list, seconds: float, rounds: int,
                  device: str) -> dict[str, Any]:
     """All candidates of one (resolution, views) configuration; see the module docstring."""
@@ -266,14 +269,14 @@ def bench_config(name: str, res: tuple[int, int], nv: int, *, slug: str, ds_dir:
         fns["complete_full_decode"] = _cand_dataset(
             SequenceDataset(src, resolutions=[res], num_views=nv, lean=False, reduced_decode=False), keys)
         bytes_per_view.update({"lean_full_decode": bytes_lean, "complete_full_decode": bytes_lean})
-    if ds512 is not None:
-        src5 = [Source(slug, str(ds512), 1)]
-        fns["lean_stored_512"] = _cand_dataset(SequenceDataset(src5, resolutions=[res], num_views=nv), keys)
-        fns["complete_stored_512"] = _cand_dataset(
+    for label, root_s in stored.items():  # the same sampling on copies stored smaller
+        src5 = [Source(slug, str(root_s), 1)]
+        fns[f"lean_stored_{label}"] = _cand_dataset(SequenceDataset(src5, resolutions=[res], num_views=nv), keys)
+        fns[f"complete_stored_{label}"] = _cand_dataset(
             SequenceDataset(src5, resolutions=[res], num_views=nv, lean=False), keys)
-        idx5 = open_processed(ds512).index.to_pylist()
+        idx5 = open_processed(root_s).index.to_pylist()
         b5 = float(np.mean([sum(max(r[f"{c}_size"], 0) for c in ("rgb", "depth", "dynamic")) for r in idx5]))
-        bytes_per_view.update({"lean_stored_512": b5, "complete_stored_512": b5})
+        bytes_per_view.update({f"lean_stored_{label}": b5, f"complete_stored_{label}": b5})
 
     per_round: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(rounds):  # interleaved: drifting machine load hits every candidate alike
@@ -350,6 +353,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--slug", default="synthetic")
     ap.add_argument("--data-root-512", type=Path, default=None,
                     help="the same dataset preprocessed with --max-side 512 (the stored-resolution lever)")
+    ap.add_argument("--data-root-320", type=Path, default=None,
+                    help="the same dataset preprocessed with --max-side 320 (measured at 224x224 only)")
     ap.add_argument("--seconds", type=float, default=3.0, help="time per candidate, split over the rounds")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved measurement rounds")
     ap.add_argument("--finish-device", default="cpu", help="device of finish_views (cpu, cuda, cuda:1, ...)")
@@ -383,21 +388,27 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(crc_cost(ds_dir, args.seconds, args.rounds), indent=2))
             return 0
         ds512 = root512 / args.slug if root512 is not None else None
-        if ds512 is not None and not (ds512 / "index.parquet").exists():
-            raise SystemExit(f"{ds512}: no index.parquet")
+        stored = {"512": ds512} if ds512 is not None else {}
+        if args.data_root_320 is not None:
+            stored["320"] = args.data_root_320 / args.slug
+        for d in stored.values():
+            if not (d / "index.parquet").exists():
+                raise SystemExit(f"{d}: no index.parquet")
         pf_root = tmp / "per_file"
         processed = open_processed(ds_dir)
         _per_file_copy(processed, pf_root)
         index = processed.index.to_pylist()
         results: dict[str, Any] = {
-            "data": str(ds_dir), "data_512": None if ds512 is None else str(ds512), "frames": len(index),
+            "data": str(ds_dir), "data_512": None if ds512 is None else str(ds512),
+            "data_320": None if args.data_root_320 is None else str(args.data_root_320 / args.slug), "frames": len(index),
             "stored_hw": [index[0]["height"], index[0]["width"]], "allocator_tuned": tuned,
             "rounds": args.rounds, "seconds_per_candidate": args.seconds,
             "machine": {"cpu_count": os.cpu_count(), "python": platform.python_version(),
                         "load_avg_1min": round(os.getloadavg()[0], 2)}}
         for name in args.configs:
             res, nv = CONFIGS[name]
-            results[name] = bench_config(name, res, nv, slug=args.slug, ds_dir=ds_dir, ds512=ds512,
+            results[name] = bench_config(name, res, nv, slug=args.slug, ds_dir=ds_dir,
+                                         stored={k: v for k, v in stored.items() if k != "320" or res[0] <= 320},
                                          pf_root=pf_root, processed=processed, index=index,
                                          seconds=args.seconds, rounds=args.rounds, device=args.finish_device)
             print(f"done {name}", file=sys.stderr)

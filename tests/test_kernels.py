@@ -317,3 +317,22 @@ def test_crop_resize_rejects_a_mismatched_reduced_image():
         views.crop_resize(np.zeros((240, 320, 3), np.uint8), None, K, (224, 224), _rng(), rgb_scale=2)
     with pytest.raises(ValueError, match="reduce"):
         imageio.decode_rgb(_textured(), 3)
+
+
+def test_reader_float16_depth_and_reduced_rgb(tmp_path):
+    from cut3r_data import open_processed
+    from cut3r_data.store import shards
+    from tests.conftest import make_frame
+
+    rng = _rng(9)
+    meta = schema.SceneMeta(slug="synthetic", split="train", scene_id="s0", is_metric=True, is_dynamic=False,
+                            is_video=True, depth_source="render")
+    shards.write_frames(tmp_path / "synthetic", "synthetic", [(meta, [make_frame(rng, i, 48, 64) for i in range(3)])])
+    ds = open_processed(tmp_path / "synthetic")
+    sid = ds.scene_ids()[0]
+    full = ds.read_frame(sid, 1)
+    f16 = ds.read_frame(sid, 1, depth_float16=True, rgb_reduce=2)
+    assert f16.depth_m.dtype == np.float16 and np.array_equal(f16.depth_m.astype(np.float32), full.depth_m)
+    assert f16.rgb.shape == (24, 32, 3) and full.rgb.shape == (48, 64, 3)
+    K, wh = ds.frame_geometry(sid, 1)
+    assert wh == (64, 48) and np.array_equal(K, full.K)

@@ -182,16 +182,18 @@ def finish_parts(batch: list, rounds: int, seconds: float) -> dict[str, dict[str
         yn = (np.arange(H, dtype=np.float32) - K[1, 2]) / K[1, 1]
         Tr, s = _ray_frames_numpy(v["camera_pose"][None], None, "release")
         prep.append((j, xn, yn, np.ascontiguousarray(v["camera_pose"][:3, :4], np.float32), Tr[0], s[0]))
-    img, pts = np.empty((3, H, W), np.float32), np.empty((H, W, 3), np.float32)
-    va, sk, ray = np.empty((H, W), np.bool_), np.empty((H, W), np.bool_), np.empty((H, W, 6), np.float32)
     jit = [views.jitter_deferred(v["img_u8"], p[0]) for v, p in zip(vs, prep)]
+    # Fresh output arrays per view, as finish_views allocates them: writing into reused, cache-hot
+    # buffers would hide the memory traffic of the 9.4 MB a 512x384 view writes.
     stages = {
         "jitter": lambda i: views.jitter_deferred(vs[i]["img_u8"], prep[i][0]),
         "model_image": lambda i: kernels.lut_planes(np.ascontiguousarray(jit[i][0]), _MODEL_LUT if jit[i][1] is None
-                                                    else _MODEL_LUT[jit[i][1]], img),
-        "pointmap_and_masks": lambda i: kernels.pointmap_rows(vs[i]["depthmap"], prep[i][1], prep[i][2],
-                                                              prep[i][3], pts, va, sk),
-        "ray_map": lambda i: kernels.ray_map_rows(prep[i][1], prep[i][2], prep[i][4], prep[i][5], ray),
+                                                    else _MODEL_LUT[jit[i][1]], np.empty((3, H, W), np.float32)),
+        "pointmap_and_masks": lambda i: kernels.pointmap_rows(
+            vs[i]["depthmap"], prep[i][1], prep[i][2], prep[i][3], np.empty((H, W, 3), np.float32),
+            np.empty((H, W), np.bool_), np.empty((H, W), np.bool_)),
+        "ray_map": lambda i: kernels.ray_map_rows(prep[i][1], prep[i][2], prep[i][4], prep[i][5],
+                                                  np.empty((H, W, 6), np.float32)),
     }
     per: dict[str, list[float]] = {k: [] for k in stages}
     for _ in range(rounds):

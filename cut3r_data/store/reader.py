@@ -124,7 +124,10 @@ def read_table_checked(path: str, fs: Any = None, *, sums: dict[str, str] | None
             f"{path} is corrupt (its sha256 differs from the one recorded when it was written); restore "
             f"it from a copy of the dataset, or delete the dataset folder and re-run the preprocessor")
     try:
-        return pq.read_table(io.BytesIO(raw), page_checksum_verification=True)
+        # use_threads=False: the tables are small, and Arrow's parquet worker threads can abort the
+        # process at interpreter exit (SIGABRT, "terminate called without an active exception",
+        # github.com/apache/arrow/issues/34314; seen once in `python -m cut3r_data.mix` here).
+        return pq.read_table(io.BytesIO(raw), page_checksum_verification=True, use_threads=False)
     except (pa.ArrowException, OSError, ValueError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise IndexUnreadableError(

@@ -19,20 +19,35 @@ All kernels release the GIL (``nogil``) and write into caller-allocated arrays.
 """
 from __future__ import annotations
 
+import logging
+
 import numba
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["F16_TO_F32", "f16_to_f32", "positive_f16_order_stats", "pointmap_rows", "ray_map_rows",
            "lut_planes"]
 
-_JIT = {"nogil": True, "boundscheck": False, "error_model": "numpy", "cache": True}
+_JIT = {"nogil": True, "boundscheck": False, "error_model": "numpy"}
+
+
+def _njit(fn):
+    """``numba.njit`` with the on-disk cache when numba can place one (next to this file, else the
+    user's cache folder); where neither is writable (a read-only install with no writable home),
+    numba refuses ``cache=True`` at decoration, and the kernels compile per process instead."""
+    try:
+        return numba.njit(cache=True, **_JIT)(fn)
+    except RuntimeError as exc:  # "cannot cache function ...: no locator available"
+        logger.warning("numba cannot cache %s (%s); compiling it in every process", fn.__name__, exc)
+        return numba.njit(**_JIT)(fn)
 
 #: float32 value of every float16 bit pattern (index = the pattern as uint16).
 F16_TO_F32 = np.arange(1 << 16, dtype=np.uint16).view(np.float16).astype(np.float32)
 F16_TO_F32.setflags(write=False)
 
 
-@numba.njit(**_JIT)
+@_njit
 def _lut16(u: np.ndarray, lut: np.ndarray, out: np.ndarray) -> None:
     for i in range(u.size):
         out[i] = lut[u[i]]
@@ -47,7 +62,7 @@ def f16_to_f32(a: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(**_JIT)
+@_njit
 def _order_stats(u: np.ndarray, hi: int, q: float) -> tuple[int, int, int]:
     counts = np.zeros(hi + 1, np.int64)
     for i in range(u.size):
@@ -105,7 +120,7 @@ def positive_f16_order_stats(depth16: np.ndarray, q: float, *, below: float = fl
     return int(n), float(F16_TO_F32[a]), float(F16_TO_F32[b])
 
 
-@numba.njit(**_JIT)
+@_njit
 def pointmap_rows(depth: np.ndarray, xn: np.ndarray, yn: np.ndarray, T: np.ndarray, pts: np.ndarray,
                   valid: np.ndarray, sky: np.ndarray) -> None:
     """World points of planar depth into ``pts`` (H, W, 3), ``valid`` and ``sky`` (H, W) bool.
@@ -141,7 +156,7 @@ def pointmap_rows(depth: np.ndarray, xn: np.ndarray, yn: np.ndarray, T: np.ndarr
             pts[v, u, 2] = rows[2, u]
 
 
-@numba.njit(**_JIT)
+@_njit
 def ray_map_rows(xn: np.ndarray, yn: np.ndarray, T: np.ndarray, s: np.ndarray, ray: np.ndarray) -> None:
     """Ray map into ``ray`` (H, W, 6): origin ``T[:, 3]``, direction
     ``((T_i0 ex + T_i2 ez) + T_i1 ey) / |e|`` with ``e = (xn + s0, yn + s1, 1 + s2)`` (the operation
@@ -180,7 +195,7 @@ def ray_map_rows(xn: np.ndarray, yn: np.ndarray, T: np.ndarray, s: np.ndarray, r
             ray[v, u, 5] = rows[2, u]
 
 
-@numba.njit(**_JIT)
+@_njit
 def lut_planes(rgb: np.ndarray, lut: np.ndarray, out: np.ndarray) -> None:
     """``out[c, v, u] = lut[rgb[v, u, c]]``: (H, W, 3) uint8 through a (256,) float32 table into
     (3, H, W) float32 (the model image, with a colour-jitter table folded in)."""

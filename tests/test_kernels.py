@@ -336,3 +336,22 @@ def test_reader_float16_depth_and_reduced_rgb(tmp_path):
     assert f16.rgb.shape == (24, 32, 3) and full.rgb.shape == (48, 64, 3)
     K, wh = ds.frame_geometry(sid, 1)
     assert wh == (64, 48) and np.array_equal(K, full.K)
+
+
+def test_kernels_compile_without_a_cache_where_numba_cannot_place_one(monkeypatch, caplog):
+    import numba
+
+    real = numba.njit
+
+    def refusing(*args, **kw):
+        if kw.get("cache"):
+            raise RuntimeError("cannot cache function 'f': no locator available for file 'x'")
+        return real(*args, **kw)
+
+    monkeypatch.setattr(numba, "njit", refusing)
+
+    def twice(a):
+        return a * 2
+
+    f = kernels._njit(twice)
+    assert f(21) == 42 and "compiling it in every process" in caplog.text

@@ -304,19 +304,27 @@ def _area_then_linear(rgb: np.ndarray, A: tuple[float, float, float, float], W: 
                           borderMode=cv2.BORDER_REPLICATE)
 
 
+def _rotates(w: int, h: int, Wt: int, Ht: int, allow: bool) -> bool:
+    """Whether :func:`crop_resize` rotates a (w, h) pp-cropped source for a (Wt, Ht) target:
+    orientations differ and rotating keeps ``exp(2 min(|ln(w/h)|, |ln(Wt/Ht)|))`` >=
+    :data:`MIN_ROTATE_GAIN` times more source pixels (near-square sources are left alone)."""
+    gain = math.exp(2 * min(abs(math.log(w / h)), abs(math.log(Wt / Ht))))
+    return bool(allow and (Wt - Ht) * (w - h) < 0 and gain >= MIN_ROTATE_GAIN)
+
+
 def reduced_decode_scale(stored_wh: tuple[int, int], K: np.ndarray, resolution: tuple[int, int], *,
                          aug_crop: int = 16, allow_rotate_crop: bool = True) -> int:
     """The largest libjpeg DCT reduction ``S`` in (8, 4, 2) at which :func:`crop_resize` of an
     image of ``stored_wh`` = (W0, H0) with intrinsics ``K`` to ``resolution`` samples the reduced
     image at a spacing between 1 and :data:`MAX_BILINEAR_REDUCTION` reduced pixels for every
     aug_crop zoom (1 when none qualifies): never enlarged, never aliased more than the full
-    path's bilinear step. 224x224 from 640x480 gives 2 (spacing 2.0-2.14 stored pixels). Decoding at 1/S then costs ~1/3 (S = 2) of a full decode, and the
-    libjpeg reduction is itself a low-pass of the S x S blocks."""
+    path's bilinear step. 224x224 from 640x480 gives 2 (spacing 2.0-2.14 stored pixels). The
+    reduced decode skips part of the inverse DCT and colour conversion (not the entropy decoding),
+    and the libjpeg reduction is itself a low-pass of the S x S blocks."""
     l, t, r, b = _pp_window(np.asarray(K, np.float64), int(stored_wh[0]), int(stored_wh[1]))
     w, h = r - l, b - t
     Wt, Ht = int(resolution[0]), int(resolution[1])
-    gain = math.exp(2 * min(abs(math.log(w / h)), abs(math.log(Wt / Ht))))
-    if allow_rotate_crop and (Wt - Ht) * (w - h) < 0 and gain >= MIN_ROTATE_GAIN:
+    if _rotates(w, h, Wt, Ht, allow_rotate_crop):
         w, h = h, w
     k = max(int(aug_crop) - 1, 0)
     s_hi = max((Wt + k) / w, (Ht + k) / h)  # the largest rescale factor any zoom gives
@@ -401,7 +409,6 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolu
         H0, W0 = np.shape(full)[:2]
         if rgb.shape[:2] != (-(-H0 // rgb_scale), -(-W0 // rgb_scale)):
             raise ValueError(f"rgb {rgb.shape[:2]} is not the 1/{rgb_scale} decode of a {(H0, W0)} image")
-        rgb_reduced = rgb
     if depth is not None and np.shape(depth) != (H0, W0):
         raise ValueError(f"depth shape {np.shape(depth)} != image shape {(H0, W0)}")
     masks = dict(masks or {})
@@ -416,7 +423,8 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolu
 
     # 1. principal-point-centred crop
     l, t, r, b = _pp_window(K, W0, H0)
-    rgb = rgb[t:b, l:r] if rgb_scale == 1 else np.empty((b - t, r - l, 0), np.uint8)  # geometry only
+    if rgb_scale == 1:  # (a reduced rgb is sampled at the end, from the full-image geometry)
+        rgb = rgb[t:b, l:r]
     if depth is not None:
         depth = np.asarray(depth)
         # float16 (the stored depth) is moved bit-exactly and converted after the crop: only the
@@ -425,17 +433,15 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolu
     masks = {k: np.asarray(m)[t:b, l:r] for k, m in masks.items()}
     K[0, 2] -= l
     K[1, 2] -= t
-    h, w = rgb.shape[:2]
+    h, w = b - t, r - l
 
     # 2. orientation: rotate 90 degrees clockwise when portrait/landscape disagree
-    # Rotating keeps exp(2 min(|ln(w/h)|, |ln(Wt/Ht)|)) times more source pixels when the
-    # orientations differ: require a real gain so near-square sources are left alone.
-    gain = math.exp(2 * min(abs(math.log(w / h)), abs(math.log(Wt / Ht))))
-    rotated = bool(allow_rotate_crop and (Wt - Ht) * (w - h) < 0 and gain >= MIN_ROTATE_GAIN)
+    rotated = _rotates(w, h, Wt, Ht, allow_rotate_crop)
     cam_rot = np.eye(3)
     if rotated:
         # clockwise: new pixel (u', v') = old pixel (u = v', v = h - 1 - u')
-        rgb = _rotate_cw(rgb) if rgb_scale == 1 else np.empty((w, h, 0), np.uint8)
+        if rgb_scale == 1:
+            rgb = _rotate_cw(rgb)
         depth = None if depth is None else _rotate_cw(depth)
         masks = {k: _rotate_cw(m) for k, m in masks.items()}
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -461,7 +467,7 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, resolu
     K[0, 2] -= x0
     K[1, 2] -= y0
     if rgb_scale != 1:
-        rgb = _reduced_sample(rgb_reduced, rgb_scale, K_src, K, (l, t), w if rotated else None, Wt, Ht)
+        rgb = _reduced_sample(rgb, rgb_scale, K_src, K, (l, t), w if rotated else None, Wt, Ht)
     elif (nw, nh) == (w, h):
         rgb = np.ascontiguousarray(rgb[y0:y0 + Ht, x0:x0 + Wt])
     elif s < 0.5 and (w % nw or h % nh):

@@ -31,7 +31,6 @@ from typing import IO, Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from cut3r_data import imageio
 from cut3r_data.store import schema
 from cut3r_data.store.schema import Frame, SceneMeta
 from cut3r_data.store.shards import INDEX_NAME, SCENES_NAME, checksums_name, member_column
@@ -74,17 +73,18 @@ class CorruptMemberError(OSError):
         return (type(self), self._args)
 
 
+def _read_bytes(path: str, fs: Any = None) -> bytes:
+    """The whole file, through ``fs`` (fsspec) when given; raises FileNotFoundError."""
+    with (fs.open(path, "rb") if fs is not None else open(path, "rb")) as f:
+        return f.read()
+
+
 def load_checksums(folder: str, name: str, fs: Any = None) -> dict[str, str] | None:
     """The ``{file name: sha256}`` map a writer stored next to its tables (None when absent:
     datasets written before checksums existed)."""
     p = f"{folder.rstrip('/')}/{name}"
     try:
-        if fs is not None:
-            with fs.open(p, "rb") as f:
-                raw = f.read()
-        else:
-            with open(p, "rb") as f:
-                raw = f.read()
+        raw = _read_bytes(p, fs)
     except FileNotFoundError:
         return None
     try:
@@ -108,15 +108,7 @@ def read_table_checked(path: str, fs: Any = None, *, sums: dict[str, str] | None
 
     import pyarrow as pa
 
-    try:
-        if fs is not None:
-            with fs.open(path, "rb") as f:
-                raw = f.read()
-        else:
-            with open(path, "rb") as f:
-                raw = f.read()
-    except FileNotFoundError:
-        raise
+    raw = _read_bytes(path, fs)
     name = path.rstrip("/").rsplit("/", 1)[-1]
     want = (sums or {}).get(name)
     if want is not None and hashlib.sha256(raw).hexdigest() != want:
@@ -161,15 +153,6 @@ class DatasetFrame(Frame):
     @property
     def single_view(self) -> bool:
         return self.scene.single_view
-
-
-def _decode_rgb(data: bytes, reduce: int) -> np.ndarray:
-    if reduce == 1:
-        return schema.decode_member("rgb.jpg", data)
-    try:
-        return imageio.decode_rgb(data, reduce)
-    except imageio.ImageDecodeError as exc:
-        raise schema.SchemaError(f"rgb.jpg: {exc}") from exc
 
 
 def _is_url(path: str) -> bool:
@@ -339,7 +322,7 @@ class ProcessedDataset:
             depth_float16: return ``depth_m`` as the stored float16 array (read-only, no copy)
                 instead of a float32 copy; the training loader converts only the pixels it keeps.
             rgb_reduce: decode ``rgb`` at 1/rgb_reduce (2, 4, 8; libjpeg DCT scaling, see
-                :func:`cut3r_data.imageio.decode_rgb`) while depth, masks and ``K`` stay at the
+                :func:`cut3r_data.store.schema.decode_rgb`) while depth, masks and ``K`` stay at the
                 stored size: for :func:`cut3r_data.sampling.views.crop_resize` with ``rgb_scale``.
 
         Returns:
@@ -359,7 +342,7 @@ class ProcessedDataset:
         depth = data.get(schema.DEPTH_MEMBER)
         ts = float(self._timestamp[row])
         return DatasetFrame(
-            rgb=_decode_rgb(data["rgb.jpg"], rgb_reduce),
+            rgb=schema.decode_rgb(data["rgb.jpg"], rgb_reduce),
             depth_m=None if depth is None else (schema.decode_depth(depth) if depth_float16
                                                 else schema.decode_member(schema.DEPTH_MEMBER, depth)),
             K=self._K[row].copy(),

@@ -67,6 +67,7 @@ __all__ = [
     "MEMBERS",
     "DEPTH_MEMBER",
     "decode_depth",
+    "decode_rgb",
     "MAX_META_BYTES",
     "Frame",
     "SceneMeta",
@@ -347,6 +348,19 @@ def _npy_header(prefix: bytes) -> tuple[int, np.dtype, tuple[int, ...], bool]:
     return fp.tell(), dtype, tuple(shape), bool(fortran)
 
 
+def decode_rgb(data: bytes, reduce: int = 1) -> np.ndarray:
+    """The (H, W, 3) uint8 RGB of an ``rgb.jpg`` member; ``reduce`` = 2, 4, 8 decodes it at that
+    fraction with libjpeg's DCT scaling (:func:`cut3r_data.imageio.decode_rgb`).
+
+    Raises:
+        SchemaError: the bytes do not decode.
+    """
+    try:
+        return imageio.decode_rgb(data, reduce)
+    except imageio.ImageDecodeError as exc:
+        raise SchemaError(f"rgb.jpg: {exc}") from exc
+
+
 def decode_depth(data: bytes) -> np.ndarray:
     """The float16 (H, W) C-order array of a ``depth.npy.zst`` member, read-only and without a copy
     (a Fortran-order file is copied once).
@@ -388,10 +402,7 @@ def decode_member(suffix: str, data: bytes) -> Any:
         SchemaError: for an unknown member, an oversized JSON member or undecodable bytes.
     """
     if suffix == "rgb.jpg":
-        try:
-            return imageio.decode_rgb(data)
-        except imageio.ImageDecodeError as exc:
-            raise SchemaError(f"rgb.jpg: {exc}") from exc
+        return decode_rgb(data)
     if suffix == DEPTH_MEMBER:
         return decode_depth(data).astype(np.float32)
     if suffix in _MASK_MEMBERS.values():

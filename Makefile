@@ -23,7 +23,7 @@ demo: $(STAMP)
 	$(PY) -m cut3r_train.demo --out $(DEMO_OUT)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -m "not gpu and not slow"
+	$(PY) -m pytest -q -m "not gpu and not slow" --durations=15
 
 # The real-browser viewer test: headless Chromium from the system packages (never a browser download),
 # driven by Playwright. Installs both where missing, then runs the tests marked `browser`.

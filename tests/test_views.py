@@ -505,11 +505,23 @@ def test_torch_jitter_matches_opencv_jitter():
     tt = jitter_torch(imgs, params, order, backend="torch")
     for i, j in enumerate(_FIXED_JITTERS):
         np.testing.assert_array_equal(cv[i].numpy(), views.apply_jitter(rgb, j))
+        if views.hue_shift_u8(j.hue) == 0:
+            # tables and the saturation blend: the same integer grey and float32 blend, the same bytes
+            np.testing.assert_array_equal(cv[i].numpy(), tt[i].numpy(), err_msg=str(j))
         d = (cv[i].to(torch.int16) - tt[i].to(torch.int16)).abs()
         # rounding differences of single pixels, amplified by later ops of the chain
         assert d.float().mean() <= 0.05 and (d > 1).float().mean() <= 1e-2, (j, d.float().mean(), d.max())
     assert torch.equal(jitter_torch(imgs[:1], torch.tensor([[1.0, 1, 1, 0]]), order[:1], backend="torch"),
                        imgs[:1])
+
+
+def test_torch_grey_is_opencv_grey_on_every_colour():
+    from cut3r_data.sampling.finish import _grey_u8
+
+    c = np.arange(1 << 24, dtype=np.uint32)
+    img = np.stack([(c >> 16) & 255, (c >> 8) & 255, c & 255], -1).astype(np.uint8).reshape(4096, 4096, 3)
+    want = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    assert torch.equal(_grey_u8(torch.from_numpy(img)), torch.from_numpy(want).to(torch.int32))
 
 
 def test_to_model_image():

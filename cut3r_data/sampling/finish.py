@@ -43,8 +43,9 @@ from cut3r_data.sampling.views import JITTER_OPS, Jitter, apply_jitter, hue_shif
 __all__ = ["finish_views", "complete_arrays", "complete_view_numpy", "jitter_torch", "model_image_torch",
            "pixel_grid", "pointmap_torch", "ray_map_torch", "complete_numpy"]
 
-#: OpenCV's fixed-point RGB -> grey weights (ITU-R 601, 14 fractional bits), as ``cv2.COLOR_RGB2GRAY``.
-_GREY_W = (4899, 9617, 1868)
+#: OpenCV's fixed-point RGB -> grey weights (ITU-R 601, 15 fractional bits): exactly
+#: ``cv2.COLOR_RGB2GRAY`` on uint8 (opencv 4.10-4.14; a test checks every colour).
+_GREY_W = (9798, 19235, 3735)
 _FLOOR_BIAS = -0.5 + 2.0 ** -10
 _LEAN_KEYS = ("img_u8", "jitter_params", "jitter_order")
 
@@ -64,7 +65,7 @@ def pixel_grid(h: int, w: int, device: str = "cpu") -> tuple[torch.Tensor, torch
 def _grey_u8(x: torch.Tensor) -> torch.Tensor:
     """(..., 3) uint8 RGB -> (...) int32 grey, OpenCV's rounding fixed-point formula."""
     xi = x.to(torch.int32)
-    return (xi[..., 0] * _GREY_W[0] + xi[..., 1] * _GREY_W[1] + xi[..., 2] * _GREY_W[2] + 8192) >> 14
+    return (xi[..., 0] * _GREY_W[0] + xi[..., 1] * _GREY_W[1] + xi[..., 2] * _GREY_W[2] + 16384) >> 15
 
 
 def _lut_apply(x: torch.Tensor, base: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
@@ -118,7 +119,10 @@ def _jitter_torch_ops(x: torch.Tensor, params: torch.Tensor, order: torch.Tensor
             if name == "brightness":
                 xs = _lut_apply(xs, torch.zeros_like(p[:, 0]), p[:, 0])
             elif name == "contrast":
-                mean = torch.floor(_grey_u8(xs).to(torch.float32).mean(dim=(-2, -1)) + 0.5)
+                # the mean grey level rounded half up, from the exact integer sum (as cv2.mean)
+                n = xs.shape[1] * xs.shape[2]
+                total = _grey_u8(xs).to(torch.int64).sum(dim=(-2, -1))
+                mean = torch.div(2 * total + n, 2 * n, rounding_mode="floor")
                 xs = _lut_apply(xs, mean, p[:, 1])
             elif name == "saturation":
                 f = p[:, 2].view(-1, 1, 1, 1)

@@ -85,7 +85,7 @@ uniformly random order of the four ops. The ops are applied in uint8 the way tor
 Remaining differences from the release (the tests bound the mean absolute difference to
 torchvision-on-PIL at 2 grey levels; measured 0.0-0.45 on a real TartanAir frame): the parameters
 come from the sample's numpy generator instead of torch's global one (same distributions); the grey
-image uses OpenCV's weights (0.299, 0.587, 0.114 in 14-bit fixed point) instead of PIL's (16-bit);
+image uses OpenCV's weights (0.299, 0.587, 0.114 in 15-bit fixed point) instead of PIL's (16-bit);
 the hue channel has 256 steps per turn (PIL: 255, and torchvision truncates ``hue * 255``) and the
 shift is ``round(256 hue)`` steps; OpenCV's HSV conversion rounds where PIL's truncates; a hue shift
 that rounds to zero steps skips the HSV round trip (torchvision always converts, a lossy round

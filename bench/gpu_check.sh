@@ -10,11 +10,50 @@
 #         bash bench/gpu_check.sh cpu        (the same script on the CPU, tiny model: a correctness run;
 #                                             no step timeouts)
 # LOADER_DATA="--data-root ROOT --slug SLUG" uses processed data instead of rendering it.
+# A GPU machine without a package index: fetch the missing wheels first where pip works
+# (bash bench/gpu_wheels.sh: into .whl/) and carry .whl along; this script installs them into a
+# private folder (WHEELS=DIR names another folder). A preflight names any import still missing, or
+# an OpenCV older than 4.10, in one line before any measurement starts (exit 2); PREFLIGHT_ONLY=1
+# stops after it.
 set -euo pipefail
 DEV="${1:-cuda}"
 PY="${PYTHON:-python}"
 TMP="$(mktemp -d)"
 trap 'rm -rf "$TMP"' EXIT
+WHEELS="${WHEELS:-.whl}"
+if compgen -G "$WHEELS/*.whl" > /dev/null; then
+  "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$TMP/site" "$WHEELS"/*.whl
+  export PYTHONPATH="$TMP/site${PYTHONPATH:+:$PYTHONPATH}"
+fi
+"$PY" - "$DEV" <<'PYEOF' || exit 2
+import importlib, sys
+
+problems = []
+# the third-party imports of bench.loader (rendering, shards, loader) and bench.train
+for mod in ("torch", "numpy", "cv2", "numba", "pyarrow", "zstandard", "webdataset", "braceexpand", "yaml",
+            "tqdm", "fsspec", "scipy"):
+    try:
+        importlib.import_module(mod)
+    except ImportError as exc:
+        problems.append(f"cannot import {mod} ({exc})")
+try:
+    import cv2
+    if not hasattr(cv2, "IMREAD_COLOR_RGB"):
+        problems.append(f"OpenCV {cv2.__version__} is older than 4.10 (WITH_OPENCV=1 bash bench/gpu_wheels.sh)")
+except ImportError:
+    pass
+if sys.argv[1].startswith("cuda"):
+    import torch
+    if not torch.cuda.is_available():
+        problems.append(f"torch {torch.__version__} sees no CUDA device")
+if problems:
+    sys.exit("gpu_check preflight: " + "; ".join(problems) + ". Fetch missing wheels where pip works "
+             "(bash bench/gpu_wheels.sh) and carry .whl to this machine.")
+PYEOF
+if [ "${PREFLIGHT_ONLY:-0}" = 1 ]; then
+  echo "gpu_check preflight: ok" >&2
+  exit 0
+fi
 # shellcheck disable=SC2206
 DATA=(${LOADER_DATA:-})
 if [ "$DEV" = "cpu" ]; then

@@ -103,17 +103,19 @@ def _hue_torch(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
 
 
 def _jitter_torch_ops(x: torch.Tensor, params: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
-    identity = torch.tensor([1.0, 1.0, 1.0, 0.0], device=params.device, dtype=params.dtype)
+    # The schedule (which image runs which op in which slot) is decided on the host from one copy
+    # of the (N, 4) parameters: no device synchronisation per op.
+    p_host, o_host = params.detach().cpu(), order.detach().cpu()
+    shifts = torch.tensor([hue_shift_u8(h) for h in p_host[:, 3].tolist()], dtype=torch.int64)
+    # An identity parameter skips its op (as the OpenCV path does): exact pass-through.
+    active = p_host != torch.tensor([1.0, 1.0, 1.0, 0.0], dtype=p_host.dtype)
+    active[:, 3] &= shifts != 0
     for slot in range(4):
         for op in range(4):
-            # An identity parameter skips its op (as the OpenCV path does): exact pass-through.
-            sel = (order[:, slot] == op) & (params[:, op] != identity[op])
-            if op == 3:
-                shifts = torch.tensor([hue_shift_u8(float(h)) for h in params[:, 3].tolist()],
-                                      device=x.device)
-                sel = sel & (shifts != 0)
-            if not bool(sel.any()):
+            rows = ((o_host[:, slot] == op) & active[:, op]).nonzero().flatten()
+            if rows.numel() == 0:
                 continue
+            sel = rows.to(x.device)
             xs, p = x[sel], params[sel]
             name = JITTER_OPS[op]
             if name == "brightness":
@@ -130,7 +132,7 @@ def _jitter_torch_ops(x: torch.Tensor, params: torch.Tensor, order: torch.Tensor
                 y = f * xs.to(torch.float32) + (1.0 - f) * grey + _FLOOR_BIAS
                 xs = torch.round(y).clamp(0, 255).to(torch.uint8)
             else:
-                xs = _hue_torch(xs, shifts[sel])
+                xs = _hue_torch(xs, shifts[rows].to(x.device))
             x[sel] = xs
     return x
 

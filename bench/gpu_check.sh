@@ -1,15 +1,18 @@
 #!/usr/bin/env bash
 # One-command GPU check, one JSON object on stdout (about 3-4 minutes on one H100 / H200; every
 # step has its own timeout, 5 minutes in all):
+#   0. rendered 640x480 data (python -m preprocess.synthetic: 4 scenes of 40 frames), unless
+#      DATA_ROOT=ROOT DATA_SLUG=SLUG name processed data;
 #   1. python -m bench.loader --finish-device cuda at 512x384 with 16 views: finish_views on the GPU
-#      (host-to-device copy included) next to every loader candidate, on rendered 640x480 data;
+#      (host-to-device copy included) next to every loader candidate;
 #   2. python -m bench.train at the 512 DPT stage's shapes (512x384, 4 views, batch 16, gradient
 #      checkpointing, bf16 autocast) with --finish: each step completes a lean pinned-CPU batch on
-#      the GPU first; reports the step time, finish_ms_per_view and the finish's share of a step.
+#      the GPU first; reports the step time, finish_ms_per_view and the finish's share of a step;
+#      then, with --loader-data, full iterations whose batches come from the trainer's loader
+#      (worker processes, finish on the GPU): the iteration time and the share spent waiting for data.
 # Usage:  bash bench/gpu_check.sh            (GPU)
 #         bash bench/gpu_check.sh cpu        (the same script on the CPU, tiny model: a correctness run;
 #                                             no step timeouts)
-# LOADER_DATA="--data-root ROOT --slug SLUG" uses processed data instead of rendering it.
 # A GPU machine without a package index: fetch the missing wheels first where pip works
 # (bash bench/gpu_wheels.sh: into .whl/) and carry .whl along; this script installs them into a
 # private folder (WHEELS=DIR names another folder). A preflight names any import still missing, or
@@ -54,20 +57,27 @@ if [ "${PREFLIGHT_ONLY:-0}" = 1 ]; then
   echo "gpu_check preflight: ok" >&2
   exit 0
 fi
-# shellcheck disable=SC2206
-DATA=(${LOADER_DATA:-})
 if [ "$DEV" = "cpu" ]; then
   TRAIN=(--config tiny --views 4 --batch 2 --steps 2 --device cpu)
   LOADER=(--seconds 1 --rounds 2)
-  T1=0 T2=0
+  RENDER=(--num-scenes 2 --frames 20)
+  T0=0 T1=0 T2=0
 else
   TRAIN=(--config 512_dpt --views 4 --batch 16 --grad-checkpointing --steps 5 --device cuda)
   LOADER=(--seconds 2 --rounds 3)
-  T1=170 T2=130
+  RENDER=(--num-scenes 4 --frames 40)
+  T0=60 T1=140 T2=150
 fi
-timeout "$T1" "$PY" -m bench.loader --finish-device "$DEV" --configs 512x384_16views "${LOADER[@]}" "${DATA[@]}" \
+ROOT="${DATA_ROOT:-$TMP/data}"
+SLUG="${DATA_SLUG:-synthetic}"
+if [ -z "${DATA_ROOT:-}" ]; then
+  timeout "$T0" "$PY" -m preprocess.synthetic --out "$ROOT" "${RENDER[@]}" --hw 480 640 --no-progress \
+    > "$TMP/render.log" 2>&1 || { echo "rendering the data failed:" >&2; cat "$TMP/render.log" >&2; exit 1; }
+fi
+timeout "$T1" "$PY" -m bench.loader --finish-device "$DEV" --configs 512x384_16views "${LOADER[@]}" \
+  --data-root "$ROOT" --slug "$SLUG" \
   > "$TMP/loader.json" 2> "$TMP/loader.err" || { echo "bench.loader failed:" >&2; cat "$TMP/loader.err" >&2; exit 1; }
-timeout "$T2" "$PY" -m bench.train --finish "${TRAIN[@]}" \
+timeout "$T2" "$PY" -m bench.train --finish "${TRAIN[@]}" --loader-data "$ROOT" --loader-slug "$SLUG" \
   > "$TMP/train.json" 2> "$TMP/train.err" || { echo "bench.train failed:" >&2; cat "$TMP/train.err" >&2; exit 1; }
 "$PY" - "$TMP/loader.json" "$TMP/train.json" <<'PYEOF'
 import json, sys

@@ -13,6 +13,13 @@ lean batch in (pinned) CPU memory and completes it on the device with
 :func:`cut3r_data.sampling.finish.finish_views` first, the data side of a training iteration
 beyond the loader workers; ``finish_ms_per_view`` and ``finish_share_of_step`` time that part alone.
 
+The full data-loading-plus-step iteration (``--loader-data ROOT --loader-slug SLUG``): the same
+steps on batches of processed data from :func:`cut3r_data.sampling.loader.build_loader` as the
+trainer builds it (``--workers`` loader processes sending lean views, ``finish_views`` on the device
+inside the loader, pinned memory on CUDA), at the config's resolution and ``--views`` / ``--batch``.
+Reports ``loader_iteration_s_median`` (batch wait + step), ``loader_wait_s_median`` (the time the
+step waited for its finished batch) and ``loader_wait_share``: what the device idles for data.
+
 Validation cost (``--val-sequences``, 0 to skip): the median time of one validation sequence as
 :mod:`cut3r_train.validate` runs it: batch 1, V views, eval mode without gradients (bf16 on GPU),
 the training losses and every :mod:`cut3r_train.metrics` metric (``--val-max-points`` points per
@@ -23,10 +30,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import statistics
 import time
+from pathlib import Path
 
 import torch
 
@@ -99,6 +108,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--finish", action="store_true",
                     help="each step first completes a lean CPU batch on the device with finish_views "
                          "(host-to-device copy + jitter, pointmaps, ray maps); also reports finish alone")
+    ap.add_argument("--loader-data", type=Path, default=None,
+                    help="processed data root: also time iterations that take their batches from the "
+                         "training loader over ROOT/SLUG (see the module docstring)")
+    ap.add_argument("--loader-slug", default="synthetic", help="the dataset under --loader-data")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="loader worker processes for --loader-data (default: cores - 1, at most 8)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -172,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
         out["mfu"] = round(flops / t / (args.peak_tflops * 1e12), 4)
     else:
         out["peak_rss_gib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2)
+    if args.loader_data is not None:
+        out.update(_loader_iterations(model, opt, autocast, args, W, H, device, cuda))
     if args.val_sequences > 0:
         out.update(_validation_cost(model, args, W, H, device, cuda))
     print(json.dumps(out, indent=2))
@@ -202,6 +219,50 @@ def _validation_cost(model, args, W: int, H: int, device: torch.device, cuda: bo
     model.train()
     return {"val_s_per_sequence": round(statistics.median(times), 4), "val_views_per_sequence": args.views,
             "val_max_points": args.val_max_points}
+
+
+
+def _loader_iterations(model, opt, autocast, args, W: int, H: int, device: torch.device,
+                       cuda: bool) -> dict[str, object]:
+    """Training iterations whose batches come from the trainer's loader (see the module docstring)."""
+    from cut3r_data.sampling.loader import Source, build_loader
+
+    ds_dir = args.loader_data / args.loader_slug
+    if not (ds_dir / "index.parquet").is_file():
+        raise SystemExit(f"--loader-data: {ds_dir} is not a processed dataset (no index.parquet); "
+                         f"run python -m preprocess.{args.loader_slug} --out {args.loader_data} first")
+    workers = args.workers if args.workers is not None else max(1, min(8, (os.cpu_count() or 2) - 1))
+    n_batches = args.steps + 2
+    loader = build_loader([Source(args.loader_slug, str(ds_dir), args.batch * n_batches)],
+                          resolutions=[(W, H)], num_views=args.views, batch_size=args.batch,
+                          allow_repeat=True, num_workers=workers, device=device)
+    waits, iters = [], []
+    it = iter(loader)
+    t_prev = None
+    for k in range(n_batches):
+        t0 = time.perf_counter()
+        views = next(it)
+        if cuda:
+            torch.cuda.synchronize()
+        t1 = time.perf_counter()
+        with autocast:
+            outs = model(views)
+        loss, _ = criterion(views, outs)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if cuda:
+            torch.cuda.synchronize()
+        t2 = time.perf_counter()
+        if k >= 2:  # the first two: worker start-up and the warm-up step
+            waits.append(t1 - t0)
+            iters.append(t2 - t_prev)
+        t_prev = t2
+    del it
+    ti, tw = statistics.median(iters), statistics.median(waits)
+    return {"loader_workers": workers, "loader_iteration_s_median": round(ti, 4),
+            "loader_iteration_s_all": [round(x, 4) for x in iters], "loader_wait_s_median": round(tw, 4),
+            "loader_wait_share": round(tw / ti, 4), "loader_frames_per_s": round(args.batch * args.views / ti, 2)}
 
 
 if __name__ == "__main__":

@@ -80,3 +80,6 @@ def test_cpu_run_prints_the_finish_and_step_figures(tmp_path):
     train = out["train"]
     assert train["finish_in_step"] is True and train["finish_ms_per_view"] > 0
     assert 0 < train["finish_share_of_step"] < 1
+    # the full iteration, batches from the trainer's loader over the rendered data
+    assert train["loader_workers"] >= 1 and len(train["loader_iteration_s_all"]) == 2
+    assert 0 < train["loader_wait_s_median"] < train["loader_iteration_s_median"]

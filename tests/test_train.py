@@ -50,15 +50,15 @@ def test_overfits_a_fixed_batch(data):
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
     losses = []
     halved = None
-    for step in range(120):  # until the loss has halved, then 10 steps more: it must stay there
+    for k in range(120):  # until the loss has halved, then 10 steps more: it must stay there
         loss, _ = criterion(views, model(views))
         opt.zero_grad()
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
         if halved is None and losses[-1] < 0.5 * losses[0]:
-            halved = step
-        if halved is not None and step == halved + 10:
+            halved = k
+        if halved is not None and k == halved + 10:
             break
     assert halved is not None and len(losses) == halved + 11, (losses[0], min(losses))
     assert max(losses[halved:]) < 0.5 * losses[0], losses[halved:]

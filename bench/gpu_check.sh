@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# One-command GPU check, one JSON object on stdout (about 3-4 minutes on one H100 / H200; every
-# step has its own timeout, 5 minutes in all):
+# One-command GPU check, one JSON object on stdout (expected 3-4 minutes on one H100 / H200, not yet
+# run on one; every step has its own timeout, 300 s in all):
 #   0. rendered 640x480 data (python -m preprocess.synthetic: 4 scenes of 40 frames), unless
 #      DATA_ROOT=ROOT DATA_SLUG=SLUG name processed data;
 #   1. python -m bench.loader --finish-device cuda at 512x384 with 16 views: finish_views on the GPU
@@ -66,7 +66,7 @@ else
   TRAIN=(--config 512_dpt --views 4 --batch 16 --grad-checkpointing --steps 5 --device cuda)
   LOADER=(--seconds 2 --rounds 3)
   RENDER=(--num-scenes 4 --frames 40)
-  T0=60 T1=140 T2=150
+  T0=40 T1=120 T2=140
 fi
 ROOT="${DATA_ROOT:-$TMP/data}"
 SLUG="${DATA_SLUG:-synthetic}"

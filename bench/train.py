@@ -221,7 +221,6 @@ def _validation_cost(model, args, W: int, H: int, device: torch.device, cuda: bo
             "val_max_points": args.val_max_points}
 
 
-
 def _loader_iterations(model, opt, autocast, args, W: int, H: int, device: torch.device,
                        cuda: bool) -> dict[str, object]:
     """Training iterations whose batches come from the trainer's loader (see the module docstring)."""

@@ -44,7 +44,7 @@ __all__ = ["finish_views", "complete_arrays", "complete_view_numpy", "jitter_tor
            "pixel_grid", "pointmap_torch", "ray_map_torch", "complete_numpy"]
 
 #: OpenCV's fixed-point RGB -> grey weights (ITU-R 601, 15 fractional bits): exactly
-#: ``cv2.COLOR_RGB2GRAY`` on uint8 (opencv 4.10-4.14; a test checks every colour).
+#: ``cv2.COLOR_RGB2GRAY`` on uint8 (a test checks every colour against the installed OpenCV).
 _GREY_W = (9798, 19235, 3735)
 _FLOOR_BIAS = -0.5 + 2.0 ** -10
 _LEAN_KEYS = ("img_u8", "jitter_params", "jitter_order")

@@ -91,6 +91,16 @@ def lean_views(views: list[dict], seed: int = 0) -> list[dict]:
     return out
 
 
+def _train_step(model, opt, autocast, views: list[dict]) -> None:
+    """Forward of the rollout, the criterion, backward and one optimiser step."""
+    with autocast:
+        outs = model(views)
+    loss, _ = criterion(views, outs)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.train", description=__doc__.split("\n")[0],
                                  formatter_class=HelpFormatter)
@@ -138,12 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         nonlocal views
         if lean is not None:
             views = finish()
-        with autocast:
-            outs = model(views)
-        loss, _ = criterion(views, outs)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        _train_step(model, opt, autocast, views)
 
     step()  # warm-up
     if cuda:
@@ -244,12 +249,7 @@ def _loader_iterations(model, opt, autocast, args, W: int, H: int, device: torch
         if cuda:
             torch.cuda.synchronize()
         t1 = time.perf_counter()
-        with autocast:
-            outs = model(views)
-        loss, _ = criterion(views, outs)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        _train_step(model, opt, autocast, views)
         if cuda:
             torch.cuda.synchronize()
         t2 = time.perf_counter()

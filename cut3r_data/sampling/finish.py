@@ -15,8 +15,9 @@ so the two cannot drift apart.
   :func:`cut3r_data.sampling.views.jitter_deferred` image by image (lookup tables, one blend,
   OpenCV's HSV conversion; consecutive tables composed, a trailing table folded into the
   model-image conversion); on any other device a torch transcription of the same integer
-  arithmetic, batched (float rounding differs at single pixels: the tests bound the mean
-  difference between the two to 0.05 grey levels).
+  arithmetic, batched. Tables and the saturation blend give the same bytes; the hue round trip
+  differs from OpenCV's SIMD conversion at single pixels (the tests bound the mean difference
+  to 0.05 grey levels).
 * **Pointmaps and ray maps** are float32. On CPU tensors (and in loader workers, ``lean=False``)
   :func:`complete_numpy` runs the fused numba kernels of :mod:`cut3r_data.kernels` view by view;
   elsewhere the batched torch kernels :func:`pointmap_torch` / :func:`ray_map_torch` run, with the

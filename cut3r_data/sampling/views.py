@@ -867,15 +867,16 @@ def make_view(frame: Any, resolution: tuple[int, int], rng: np.random.Generator,
     if camera_only:
         depth = np.zeros((H, W), np.float32)
     else:
-        # No defensive copy: nothing below writes to the depth except the valid-mask path, which copies.
         depth = cr.depth.astype(np.float32, copy=False)
-        if depth_rules is not None:
+        if depth_rules is not None or "valid_mask" in cr.masks:
+            # the rules below write in place: copy once, and only where the crop kept the caller's
+            # array (never write into the caller's frame)
             if depth_in is not None and np.shares_memory(depth, depth_in):
-                depth = depth.copy()  # never write into the caller's frame
-            depth = depth_rules.apply(depth, cr.masks.get("dynamic_mask"))
-        if "valid_mask" in cr.masks:
-            depth = depth.copy()
-            depth[~cr.masks["valid_mask"] & (depth > 0)] = 0.0
+                depth = depth.copy()
+            if depth_rules is not None:
+                depth = depth_rules.apply(depth, cr.masks.get("dynamic_mask"))
+            if "valid_mask" in cr.masks:
+                depth[~cr.masks["valid_mask"] & (depth > 0)] = 0.0
     j = jitter if jitter is not None else Jitter.identity()
     view: dict[str, Any] = {
         "true_shape": np.array([H, W], np.int32), "depthmap": depth,

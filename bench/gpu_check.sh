@@ -4,7 +4,8 @@
 #   0. rendered 640x480 data (python -m preprocess.synthetic: 4 scenes of 40 frames), unless
 #      DATA_ROOT=ROOT DATA_SLUG=SLUG name processed data;
 #   1. python -m bench.loader --finish-device cuda at 512x384 with 16 views: finish_views on the GPU
-#      (host-to-device copy included) next to every loader candidate;
+#      (host-to-device copy included; batched, and view by view as it was before) next to every
+#      loader candidate;
 #   2. python -m bench.train at the 512 DPT stage's shapes (512x384, 4 views, batch 16, gradient
 #      checkpointing, bf16 autocast) with --finish: each step completes a lean pinned-CPU batch on
 #      the GPU first; reports the step time, finish_ms_per_view and the finish's share of a step;
@@ -84,5 +85,7 @@ import json, sys
 loader, train = (json.load(open(p)) for p in sys.argv[1:3])
 cfg = loader["512x384_16views"]
 print(json.dumps({"finish_ms_per_view": cfg["finish_ms_per_view"],
+                  "finish_view_by_view_ms_per_view": cfg["finish_view_by_view_ms_per_view"],
+                  "finish_torch_ops": cfg["finish_torch_ops"],
                   "loader_candidates": cfg["candidates"], "train": train}, indent=2))
 PYEOF

@@ -26,7 +26,12 @@ Candidates (one function each, ``_cand_*``):
 * ``finish_cpu_stages_ms_per_view``: the CPU completion's stages (jitter, model image, pointmap
   and masks, ray map) timed apart on the same views: where ``finish`` spends its time.
 * ``finish``: ``finish_views`` alone on one collated lean sample (``ms_per_view``), on
-  ``--finish-device`` (CUDA time includes the host-to-device copy and a synchronise).
+  ``--finish-device`` (CUDA time includes the host-to-device copy and a synchronise);
+  ``finish_view_by_view`` the same views completed with one ``complete_arrays`` call per view
+  position, as ``finish_views`` did before it concatenated them (timed in the same rounds).
+* ``finish_torch_ops``: how many torch operations (views excepted; on a GPU each is at least one
+  kernel launch) the torch backend dispatches for that sample, batched and view by view, counted
+  on CPU tensors with a ``TorchDispatchMode``.
 * ``lean_full_decode`` / ``complete_full_decode``: the stored-resolution lever, measured: where the
   target plus the largest aug_crop zoom is at most half the stored size (224x224 from 640x480), the
   loader decodes the JPEG at 1/2 (1/4, 1/8) with libjpeg-turbo's DCT scaling
@@ -162,6 +167,55 @@ def _cand_finish(batch: list, device: str) -> Fn:
     return fn
 
 
+def finish_view_by_view(batch: list, device: str | None, backend: str = "auto") -> list[dict]:
+    """``finish_views`` with one ``complete_arrays`` call per view position (the reference the
+    batched call is measured against; same outputs)."""
+    import torch
+
+    from cut3r_data.sampling.finish import _LEAN_KEYS, complete_arrays
+
+    out = []
+    for view in batch:
+        v = {k: (t.to(device, non_blocking=True) if isinstance(t, torch.Tensor) and device is not None else t)
+             for k, t in view.items()}
+        ref = out[0]["camera_pose"] if out else v["camera_pose"]
+        lean = [v.pop(k) for k in _LEAN_KEYS]
+        v.update(complete_arrays(*lean, v["depthmap"], v["camera_intrinsics"], v["camera_pose"], ref,
+                                 backend=backend))
+        out.append(v)
+    return out
+
+
+def _cand_finish_view_by_view(batch: list, device: str) -> Fn:
+    def fn(k: int) -> None:
+        finish_view_by_view(batch, device)
+        _sync(device)
+    return fn
+
+
+def torch_op_counts(batch: list) -> dict[str, int]:
+    """Torch operations (view ops excepted) that the torch backend dispatches to complete
+    ``batch`` (CPU tensors): in one ``finish_views`` call and view by view."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class _Count(TorchDispatchMode):
+        def __init__(self) -> None:
+            super().__init__()
+            self.n = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.n += not func.is_view
+            return func(*args, **(kwargs or {}))
+
+    counts = {}
+    for name, fn in (("batched", lambda: finish_views(batch, backend="torch")),
+                     ("view_by_view", lambda: finish_view_by_view(batch, None, backend="torch"))):
+        with _Count() as c:
+            fn()
+        counts[name] = c.n
+    return counts
+
+
 def finish_parts(batch: list, rounds: int, seconds: float) -> dict[str, dict[str, float]]:
     """Where the CPU completion's time goes: ms per view of each stage of
     :func:`cut3r_data.sampling.finish.complete_numpy` (jitter, model image, pointmap + masks, ray
@@ -259,6 +313,7 @@ def bench_config(name: str, res: tuple[int, int], nv: int, *, slug: str, ds_dir:
         "complete": _cand_dataset(full, keys),
         "decode_only": _cand_decode(processed, plans),
         "finish": _cand_finish(views.collate_views([timed[keys[0]]]), device),
+        "finish_view_by_view": _cand_finish_view_by_view(views.collate_views([timed[keys[0]]]), device),
     }
     bytes_per_view = {"release": pf_bytes, "release_without_depth_rules": pf_bytes, "lean": bytes_lean,
                       "lean_plus_finish": bytes_lean,
@@ -287,7 +342,7 @@ def bench_config(name: str, res: tuple[int, int], nv: int, *, slug: str, ds_dir:
     out: dict[str, Any] = {"candidates": {}}
     rel = per_round["release"]
     for key, rates in per_round.items():
-        if key == "finish":
+        if key.startswith("finish"):
             continue
         vps = [r * nv for r in rates]
         entry: dict[str, Any] = {"views_per_s": _spread(vps, 1), "vs_release": _spread(
@@ -302,6 +357,9 @@ def bench_config(name: str, res: tuple[int, int], nv: int, *, slug: str, ds_dir:
                                                         min(seconds, 3.0))
     out["finish_ms_per_view"] = {"device": device,
                                  **_spread([1000.0 / (r * nv) for r in per_round["finish"]], 2)}
+    out["finish_view_by_view_ms_per_view"] = {
+        "device": device, **_spread([1000.0 / (r * nv) for r in per_round["finish_view_by_view"]], 2)}
+    out["finish_torch_ops"] = torch_op_counts(views.collate_views([timed[keys[0]]]))
     out["lean_vs_decode_only"] = ratio("lean", "decode_only")
     if scale > 1:
         out["reduced_decode_scale"] = scale

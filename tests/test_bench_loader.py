@@ -31,4 +31,8 @@ def test_bench_loader_reports_every_candidate(tmp_path, capsys):
     assert cfg["reduced_decode_scale"] == 2
     assert set(cfg["finish_cpu_stages_ms_per_view"]) == {"jitter", "model_image", "pointmap_and_masks", "ray_map"}
     assert cfg["finish_ms_per_view"]["device"] == "cpu" and cfg["finish_ms_per_view"]["min"] > 0
+    assert cfg["finish_view_by_view_ms_per_view"]["min"] > 0
+    # one completion for the batch: the torch backend's op count no longer grows with the views
+    ops = cfg["finish_torch_ops"]
+    assert 0 < ops["batched"] < ops["view_by_view"] / 3
     assert set(cfg["targets_met_in_every_round"]) == {"complete_vs_release>=6.0", "lean_vs_release>=10.0"}

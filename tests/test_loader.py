@@ -147,6 +147,26 @@ def test_lean_views_finished_on_device_equal_full_views(root):
                 assert torch.equal(va[k], vb[k]), k
 
 
+@pytest.mark.parametrize("backend", ["cpu", "torch"])
+def test_one_completion_per_batch_equals_one_per_view(root, backend):
+    from cut3r_data.sampling.finish import _LEAN_KEYS, complete_arrays, finish_views
+    from cut3r_data.sampling.views import collate_views
+
+    ds = _loader(root, ("synthetic",), (8,)).dataset
+    batch = collate_views([ds[(0, 3, 0, 4, 11)], ds[(0, 5, 0, 4, 12)]])
+    ref = batch[0]["camera_pose"]
+    want = [complete_arrays(*(v[k] for k in _LEAN_KEYS), v["depthmap"], v["camera_intrinsics"],
+                            v["camera_pose"], ref, "release", backend=backend) for v in batch]
+    got = finish_views(batch, backend=backend)
+    assert len(got) == 4 and all(g["img"].shape[0] == 2 for g in got)
+    for g, w in zip(got, want):
+        assert not set(_LEAN_KEYS) & set(g)
+        for k, t in w.items():
+            assert torch.equal(g[k], t), k
+    # the input batch is left as it was (lean keys still there, nothing added)
+    assert all("img_u8" in v and "img" not in v for v in batch)
+
+
 def test_posed_single_view_sources_are_sampled_as_videos(tmp_path):
     """A single-view source preprocessed with --poses (real poses, single_view off) is drawn as
     ordered sequences of one scene with its relative poses, not as independent resets."""
@@ -196,3 +216,17 @@ def test_reduced_jpeg_decode_changes_only_the_image(root):
                 elif isinstance(va, np.ndarray):
                     assert np.array_equal(va, b[k]), k
     assert changed > 0
+
+
+def test_main_process_allocator_is_tuned_only_where_it_does_pixel_work(root, monkeypatch):
+    from cut3r_data.sampling import loader as L
+
+    calls = []
+    monkeypatch.setattr(L, "tune_allocator", lambda: calls.append(1) or True)
+    next(iter(_loader(root)))  # no workers, views completed on the CPU: this process works
+    assert calls == [1]
+    next(iter(_loader(root, tune_main_allocator=False)))
+    assert calls == [1]
+    assert _loader(root, num_workers=2, device="cpu").does_pixel_work_here()
+    assert _loader(root, num_workers=2, device=None).does_pixel_work_here()
+    assert not _loader(root, num_workers=2, device="cuda").does_pixel_work_here()

@@ -389,24 +389,47 @@ def complete_view_numpy(view: dict[str, Any], raymap_convention: str = "release"
 
 
 def finish_views(batch: list[dict[str, Any]], device: torch.device | str | None = None, *,
-                 raymap_convention: str = "release", non_blocking: bool = True) -> list[dict[str, Any]]:
+                 raymap_convention: str = "release", non_blocking: bool = True,
+                 backend: str = "auto") -> list[dict[str, Any]]:
     """Move a lean batch (``views.collate_views`` of lean views) to ``device`` and complete it.
 
     Adds ``img`` (B, 3, H, W) float32 in [-1, 1] (jittered), ``pts3d`` (B, H, W, 3),
     ``valid_mask``, ``sky_mask`` (B, H, W) bool and ``ray_map`` (B, H, W, 6) relative to view 0
     (``inv(view0 camera_pose) @ camera_pose``, an identity product for this project's relative
     poses); removes the lean-only keys. Views that are already complete are only moved.
+
+    ``backend`` as :func:`complete_arrays`. Where it resolves to torch (any device but the CPU),
+    the lean views of one resolution (all of them, in this project's batches) are completed in
+    one call over their concatenation, and each view's outputs are consecutive slices of the
+    shared result tensors: one set of kernel launches per batch instead of one per view position
+    (16x fewer torch ops at 512x384 with 16 views; ``python -m bench.loader`` counts them), every
+    value what a call per view gives (tests). The CPU backend works view by view anyway, so
+    there each view keeps its own call (concatenating would only add a copy).
     """
     out: list[dict[str, Any]] = []
-    ref = None
+    groups: dict[tuple, list[dict[str, Any]]] = {}
     for view in batch:
         v = {k: (t.to(device, non_blocking=non_blocking) if isinstance(t, torch.Tensor) and device is not None
                  else t) for k, t in view.items()}
-        if ref is None:
-            ref = v["camera_pose"]
-        if "img_u8" in v:
-            lean = [v.pop(k) for k in _LEAN_KEYS]
-            v.update(complete_arrays(*lean, v["depthmap"], v["camera_intrinsics"], v["camera_pose"], ref,
-                                     raymap_convention))
         out.append(v)
+        if "img_u8" in v:
+            img = v["img_u8"]
+            cpu = backend == "cpu" or (backend == "auto" and img.device.type == "cpu")
+            groups.setdefault((len(out),) if cpu else (tuple(img.shape), str(img.device)), []).append(v)
+    if not out:
+        return out
+    ref = out[0]["camera_pose"]
+    for vs in groups.values():
+        def cat(key: str, vs=vs) -> torch.Tensor:
+            return vs[0][key] if len(vs) == 1 else torch.cat([v[key] for v in vs])
+
+        refs = ref if len(vs) == 1 else ref.repeat(len(vs), 1, 1)
+        done = complete_arrays(cat("img_u8"), cat("jitter_params"), cat("jitter_order"), cat("depthmap"),
+                               cat("camera_intrinsics"), cat("camera_pose"), refs, raymap_convention,
+                               backend=backend)
+        b = vs[0]["img_u8"].shape[0]
+        for i, v in enumerate(vs):
+            for k in _LEAN_KEYS:
+                del v[k]
+            v.update({k: t[i * b:(i + 1) * b] for k, t in done.items()})
     return out

@@ -56,7 +56,13 @@ def tune_allocator() -> bool:
     a fresh ``mmap`` whose pages fault in on first touch. Raising the mmap and trim thresholds
     makes them reuse heap memory: measured with ``python -m bench.loader`` (the benchmark calls
     this too, for every candidate), about 10-20 % more frames/s per worker. Loader workers call it
-    at start; a no-op (returns False) on non-glibc systems.
+    at start, and :class:`SequenceLoader` in its own process wherever that process builds or
+    completes views itself (``num_workers=0``, or ``finish_views`` on the CPU): a CPU-completed
+    512x384 batch allocates ~9.4 MB of float32 outputs per view, and with glibc's defaults every
+    page of it faults in anew on each batch (``python -m bench.allocator``). A no-op (returns
+    False) on non-glibc systems. Both thresholds are set together: setting the mmap threshold
+    alone switches off glibc's dynamic thresholds and leaves the trim threshold at 128 KiB, which
+    makes things worse.
     """
     import ctypes
     import ctypes.util
@@ -430,12 +436,18 @@ class SequenceLoader:
     Iterating yields the batches of the current epoch from the saved step on; ``state_dict()``
     records (epoch, batches handed out), so a loader restored from it continues with precisely
     the batch an uninterrupted run would have yielded next.
+
+    ``tune_main_allocator``: where this process does per-pixel work itself (``num_workers=0``, or
+    ``device`` None / CPU, so that :func:`~cut3r_data.sampling.finish.finish_views` completes on
+    the CPU), iterating calls :func:`tune_allocator` here too, as every worker does; False leaves
+    this process's allocator as it is (freed memory then goes back to the OS sooner).
     """
 
     def __init__(self, dataset: SequenceDataset, sampler: CurriculumBatchSampler, *, num_workers: int = 0,
                  pin_memory: bool = False, prefetch_factor: int | None = None,
-                 device: torch.device | str | None = None) -> None:
+                 device: torch.device | str | None = None, tune_main_allocator: bool = True) -> None:
         self.dataset, self.sampler, self.device = dataset, sampler, device
+        self.tune_main_allocator = tune_main_allocator
         self.num_workers, self.pin_memory, self.prefetch_factor = num_workers, pin_memory, prefetch_factor
         self.epoch = sampler.epoch
         self.step = sampler.start_step
@@ -453,6 +465,8 @@ class SequenceLoader:
         if self.num_workers > 0 and self.prefetch_factor is not None:
             kw["prefetch_factor"] = self.prefetch_factor
         _PARENT["pid"] = os.getpid()
+        if self.tune_main_allocator and self.does_pixel_work_here():
+            tune_allocator()
         dl = DataLoader(self.dataset, batch_sampler=self.sampler, num_workers=self.num_workers,
                         collate_fn=views.collate_views, pin_memory=self.pin_memory,
                         persistent_workers=False, worker_init_fn=_worker_init if self.num_workers else None,
@@ -461,6 +475,10 @@ class SequenceLoader:
             self.step += 1
             self.resampled += int(torch.as_tensor(batch[0]["resampled"]).sum())
             yield finish_views(batch, self.device, raymap_convention=self.dataset.raymap_convention)
+
+    def does_pixel_work_here(self) -> bool:
+        """Whether this process builds views (no workers) or completes them on the CPU."""
+        return self.num_workers == 0 or self.device is None or torch.device(self.device).type == "cpu"
 
     def state_dict(self) -> dict[str, int]:
         return {"epoch": self.epoch, "step": self.step, "resampled": self.resampled}
@@ -473,8 +491,10 @@ class SequenceLoader:
 def build_loader(sources: Sequence[Source], *, resolutions: Sequence[tuple[int, int]], num_views: int,
                  min_views: int | None = None, batch_size: int, allow_repeat: bool = False,
                  world_size: int = 1, rank: int = 0, seed: int = 0, num_workers: int = 0,
-                 device: torch.device | str | None = None, **dataset_kw: Any) -> SequenceLoader:
-    """The loader of one rank for a mix of sources (the trainer's entry point)."""
+                 device: torch.device | str | None = None, tune_main_allocator: bool = True,
+                 **dataset_kw: Any) -> SequenceLoader:
+    """The loader of one rank for a mix of sources (the trainer's entry point); ``dataset_kw`` go
+    to :class:`SequenceDataset`, ``tune_main_allocator`` to :class:`SequenceLoader`."""
     ds = SequenceDataset(sources, resolutions=resolutions, num_views=num_views, allow_repeat=allow_repeat,
                          **dataset_kw)
     sampler = CurriculumBatchSampler(ds.source_sizes(), [s.samples_per_epoch for s in sources],
@@ -482,4 +502,4 @@ def build_loader(sources: Sequence[Source], *, resolutions: Sequence[tuple[int, 
                                      n_resolutions=len(resolutions), world_size=world_size, rank=rank,
                                      seed=seed)
     return SequenceLoader(ds, sampler, num_workers=num_workers, pin_memory=torch.cuda.is_available(),
-                          device=device)
+                          device=device, tune_main_allocator=tune_main_allocator)

@@ -28,7 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
+from bench.loader import _render_data, _spread
 
 RES, VIEWS = (512, 384), 16
 
@@ -56,11 +56,6 @@ def _child(ds_dir: Path, slug: str, tuned: bool, batch: int, batches: int) -> di
             "peak_rss_mb": r1.ru_maxrss / 1024.0}
 
 
-def _spread(vals: list[float], digits: int = 2) -> dict[str, float]:
-    return {"min": round(min(vals), digits), "median": round(float(np.median(vals)), digits),
-            "max": round(max(vals), digits)}
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.allocator", description=__doc__.split("\n")[0])
     ap.add_argument("--data-root", type=Path, default=None)
@@ -78,8 +73,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         root, slug = args.data_root, args.slug
         if root is None or not (root / slug / "index.parquet").exists():
-            from bench.loader import _render_data
-
             root, slug = tmp / "root", "synthetic"
             with contextlib.redirect_stdout(io.StringIO()):
                 _render_data(root)

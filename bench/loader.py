@@ -160,9 +160,9 @@ def _cand_decode(processed, plans: list) -> Fn:
     return fn
 
 
-def _cand_finish(batch: list, device: str) -> Fn:
+def _cand_finish(batch: list, device: str, finish: Callable[[list, str], Any] = finish_views) -> Fn:
     def fn(k: int) -> None:
-        finish_views(batch, device)
+        finish(batch, device)
         _sync(device)
     return fn
 
@@ -184,13 +184,6 @@ def finish_view_by_view(batch: list, device: str | None, backend: str = "auto") 
                                  backend=backend))
         out.append(v)
     return out
-
-
-def _cand_finish_view_by_view(batch: list, device: str) -> Fn:
-    def fn(k: int) -> None:
-        finish_view_by_view(batch, device)
-        _sync(device)
-    return fn
 
 
 def torch_op_counts(batch: list) -> dict[str, int]:
@@ -313,7 +306,7 @@ def bench_config(name: str, res: tuple[int, int], nv: int, *, slug: str, ds_dir:
         "complete": _cand_dataset(full, keys),
         "decode_only": _cand_decode(processed, plans),
         "finish": _cand_finish(views.collate_views([timed[keys[0]]]), device),
-        "finish_view_by_view": _cand_finish_view_by_view(views.collate_views([timed[keys[0]]]), device),
+        "finish_view_by_view": _cand_finish(views.collate_views([timed[keys[0]]]), device, finish_view_by_view),
     }
     bytes_per_view = {"release": pf_bytes, "release_without_depth_rules": pf_bytes, "lean": bytes_lean,
                       "lean_plus_finish": bytes_lean,

@@ -147,8 +147,8 @@ def test_lean_views_finished_on_device_equal_full_views(root):
                 assert torch.equal(va[k], vb[k]), k
 
 
-@pytest.mark.parametrize("backend", ["cpu", "torch"])
-def test_one_completion_per_batch_equals_one_per_view(root, backend):
+@pytest.mark.parametrize("backend,per_call", [("cpu", 64), ("torch", 64), ("torch", 5)])
+def test_one_completion_per_batch_equals_one_per_view(root, backend, per_call):
     from cut3r_data.sampling.finish import _LEAN_KEYS, complete_arrays, finish_views
     from cut3r_data.sampling.views import collate_views
 
@@ -157,12 +157,14 @@ def test_one_completion_per_batch_equals_one_per_view(root, backend):
     ref = batch[0]["camera_pose"]
     want = [complete_arrays(*(v[k] for k in _LEAN_KEYS), v["depthmap"], v["camera_intrinsics"],
                             v["camera_pose"], ref, "release", backend=backend) for v in batch]
-    got = finish_views(batch, backend=backend)
+    got = finish_views(batch, backend=backend, max_images_per_call=per_call)  # 5: calls of 2 views
     assert len(got) == 4 and all(g["img"].shape[0] == 2 for g in got)
     for g, w in zip(got, want):
         assert not set(_LEAN_KEYS) & set(g)
         for k, t in w.items():
             assert torch.equal(g[k], t), k
+    calls = len({g["img"].untyped_storage().data_ptr() for g in got})  # one result storage per call
+    assert calls == {("cpu", 64): 4, ("torch", 64): 1, ("torch", 5): 2}[backend, per_call]
     # the input batch is left as it was (lean keys still there, nothing added)
     assert all("img_u8" in v and "img" not in v for v in batch)
 

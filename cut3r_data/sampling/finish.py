@@ -390,7 +390,7 @@ def complete_view_numpy(view: dict[str, Any], raymap_convention: str = "release"
 
 def finish_views(batch: list[dict[str, Any]], device: torch.device | str | None = None, *,
                  raymap_convention: str = "release", non_blocking: bool = True,
-                 backend: str = "auto") -> list[dict[str, Any]]:
+                 backend: str = "auto", max_images_per_call: int = 64) -> list[dict[str, Any]]:
     """Move a lean batch (``views.collate_views`` of lean views) to ``device`` and complete it.
 
     Adds ``img`` (B, 3, H, W) float32 in [-1, 1] (jittered), ``pts3d`` (B, H, W, 3),
@@ -403,8 +403,12 @@ def finish_views(batch: list[dict[str, Any]], device: torch.device | str | None 
     one call over their concatenation, and each view's outputs are consecutive slices of the
     shared result tensors: one set of kernel launches per batch instead of one per view position
     (16x fewer torch ops at 512x384 with 16 views; ``python -m bench.loader`` counts them), every
-    value what a call per view gives (tests). The CPU backend works view by view anyway, so
-    there each view keeps its own call (concatenating would only add a copy).
+    value what a call per view gives (tests). A call takes whole view positions up to
+    ``max_images_per_call`` images (at least one position): the torch backend's temporaries peak
+    at ~78 bytes per pixel of a call (0.93 GB for 64 images at 512x384, measured as the peak
+    resident memory over the outputs on CPU tensors), freed before the training step. The
+    CPU backend works view by view anyway, so there each view keeps its own call (concatenating
+    would only add a copy).
     """
     out: list[dict[str, Any]] = []
     groups: dict[tuple, list[dict[str, Any]]] = {}
@@ -415,7 +419,10 @@ def finish_views(batch: list[dict[str, Any]], device: torch.device | str | None 
         if "img_u8" in v:
             img = v["img_u8"]
             cpu = backend == "cpu" or (backend == "auto" and img.device.type == "cpu")
-            groups.setdefault((len(out),) if cpu else (tuple(img.shape), str(img.device)), []).append(v)
+            key = (len(out),) if cpu else (tuple(img.shape), str(img.device))
+            if key in groups and (len(groups[key]) + 1) * img.shape[0] > max_images_per_call:
+                groups[(len(out), "full")] = groups.pop(key)  # this call is full: start the next
+            groups.setdefault(key, []).append(v)
     if not out:
         return out
     ref = out[0]["camera_pose"]

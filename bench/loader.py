@@ -168,22 +168,9 @@ def _cand_finish(batch: list, device: str, finish: Callable[[list, str], Any] = 
 
 
 def finish_view_by_view(batch: list, device: str | None, backend: str = "auto") -> list[dict]:
-    """``finish_views`` with one ``complete_arrays`` call per view position (the reference the
-    batched call is measured against; same outputs)."""
-    import torch
-
-    from cut3r_data.sampling.finish import _LEAN_KEYS, complete_arrays
-
-    out = []
-    for view in batch:
-        v = {k: (t.to(device, non_blocking=True) if isinstance(t, torch.Tensor) and device is not None else t)
-             for k, t in view.items()}
-        ref = out[0]["camera_pose"] if out else v["camera_pose"]
-        lean = [v.pop(k) for k in _LEAN_KEYS]
-        v.update(complete_arrays(*lean, v["depthmap"], v["camera_intrinsics"], v["camera_pose"], ref,
-                                 backend=backend))
-        out.append(v)
-    return out
+    """``finish_views`` with one ``complete_arrays`` call per view position (a call capped at one
+    position's images): the reference the batched call is measured against; same outputs."""
+    return finish_views(batch, device, backend=backend, max_images_per_call=batch[0]["img_u8"].shape[0])
 
 
 def torch_op_counts(batch: list) -> dict[str, int]:

@@ -411,22 +411,26 @@ def finish_views(batch: list[dict[str, Any]], device: torch.device | str | None 
     would only add a copy).
     """
     out: list[dict[str, Any]] = []
-    groups: dict[tuple, list[dict[str, Any]]] = {}
+    calls: list[list[dict[str, Any]]] = []  # the views of each complete_arrays call
+    filling: dict[tuple, list[dict[str, Any]]] = {}  # per (shape, device): the call still taking views
     for view in batch:
         v = {k: (t.to(device, non_blocking=non_blocking) if isinstance(t, torch.Tensor) and device is not None
                  else t) for k, t in view.items()}
         out.append(v)
-        if "img_u8" in v:
-            img = v["img_u8"]
-            cpu = backend == "cpu" or (backend == "auto" and img.device.type == "cpu")
-            key = (len(out),) if cpu else (tuple(img.shape), str(img.device))
-            if key in groups and (len(groups[key]) + 1) * img.shape[0] > max_images_per_call:
-                groups[(len(out), "full")] = groups.pop(key)  # this call is full: start the next
-            groups.setdefault(key, []).append(v)
+        if "img_u8" not in v:
+            continue
+        img = v["img_u8"]
+        cpu = backend == "cpu" or (backend == "auto" and img.device.type == "cpu")
+        key = (tuple(img.shape), str(img.device))
+        call = None if cpu else filling.get(key)
+        if call is None or (len(call) + 1) * img.shape[0] > max_images_per_call:
+            call = filling[key] = []
+            calls.append(call)
+        call.append(v)
     if not out:
         return out
     ref = out[0]["camera_pose"]
-    for vs in groups.values():
+    for vs in calls:
         def cat(key: str, vs=vs) -> torch.Tensor:
             return vs[0][key] if len(vs) == 1 else torch.cat([v[key] for v in vs])
 
